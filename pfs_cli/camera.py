@@ -1,0 +1,198 @@
+"""Cameras, boxes and crops.
+
+Conventions (see :mod:`pfs_cli.pose` for the object frame and viewpoints):
+
+* Camera frames. **OpenCV** (vision): x right, y down, z forward. **OpenGL**
+  (graphics, pyrender): x right, y up, z backward. :func:`opencv_to_opengl` is
+  the one converter; nothing else flips axes.
+* Pixels: ``(u, v)`` with u to the right and v down; pixel centres at integer
+  + 0.5 (the top-left pixel covers [0, 1) x [0, 1)).
+* Boxes: ``bbox_xywh = (x, y, w, h)`` in pixels, (x, y) the top-left corner.
+* Intrinsics ``K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``.
+* Allocentric vs egocentric: a crop sees the object along the ray through the
+  crop centre. The *virtual camera* of a crop has its optical axis on that
+  ray and is turned from the real camera by the smallest rotation
+  ``R_virt2cam`` (axis ``z x ray``). Then
+  ``R_obj2cam (egocentric) = R_virt2cam @ R_obj2virt (allocentric)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# OpenCV <-> OpenGL camera axes: flip y and z. Its own inverse.
+_CV_GL = np.diag([1.0, -1.0, -1.0])
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics in pixels for an image of ``width`` x ``height``."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @classmethod
+    def from_fov(cls, width: int, height: int, fov_y_deg: float) -> "Intrinsics":
+        """Square pixels, principal point at the image centre, vertical field of view."""
+        fy = 0.5 * height / math.tan(math.radians(fov_y_deg) / 2.0)
+        return cls(fy, fy, width / 2.0, height / 2.0, int(width), int(height))
+
+    @classmethod
+    def from_K(cls, K, width: int, height: int) -> "Intrinsics":
+        K = np.asarray(K, dtype=np.float64)
+        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
+
+    def as_dict(self) -> dict:
+        return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width, "height": self.height}
+
+    def scaled_to(self, width: int, height: int) -> "Intrinsics":
+        """The same camera for an image resized to ``width`` x ``height``."""
+        sx, sy = width / self.width, height / self.height
+        return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, int(width), int(height))
+
+
+def opencv_to_opengl(R_cv: np.ndarray, t_cv: np.ndarray | None = None):
+    """Pose in an OpenCV camera -> the same pose in an OpenGL camera (and back: it is an involution).
+
+    ``R_cv`` maps object -> OpenCV camera; returns ``R_gl`` (and ``t_gl`` when ``t_cv`` is given).
+    """
+    R_gl = _CV_GL @ np.asarray(R_cv, dtype=np.float64)
+    if t_cv is None:
+        return R_gl
+    return R_gl, _CV_GL @ np.asarray(t_cv, dtype=np.float64)
+
+
+opengl_to_opencv = opencv_to_opengl
+
+
+def project_points(points_obj: np.ndarray, R_obj2cam: np.ndarray, t_obj2cam: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Project Nx3 object points to Nx2 pixels (u, v) with an OpenCV camera."""
+    p_cam = np.asarray(points_obj, dtype=np.float64) @ np.asarray(R_obj2cam).T + np.asarray(t_obj2cam).reshape(1, 3)
+    uvw = p_cam @ np.asarray(K, dtype=np.float64).T
+    return uvw[:, :2] / uvw[:, 2:3]
+
+
+# --- boxes and crops ---------------------------------------------------------------------------
+
+
+def validate_bbox(bbox_xywh, image_width: int, image_height: int) -> tuple[float, float, float, float]:
+    """Check a box against an image; returns it as floats. Raises ValueError with the reason."""
+    try:
+        x, y, w, h = (float(v) for v in bbox_xywh)
+    except (TypeError, ValueError):
+        raise ValueError(f"box must be 4 numbers x,y,w,h, got {bbox_xywh!r}") from None
+    if not all(math.isfinite(v) for v in (x, y, w, h)):
+        raise ValueError(f"box has non-finite values: {bbox_xywh!r}")
+    if w < 2 or h < 2:
+        raise ValueError(f"box {x:g},{y:g},{w:g},{h:g} is smaller than 2 px")
+    if x + w <= 0 or y + h <= 0 or x >= image_width or y >= image_height:
+        raise ValueError(f"box {x:g},{y:g},{w:g},{h:g} lies outside the {image_width}x{image_height} image")
+    return x, y, w, h
+
+
+@dataclass(frozen=True)
+class CropTransform:
+    """Affine map of a resize-and-pad crop: ``crop_uv = scale * image_uv + offset``."""
+
+    scale: float
+    offset_u: float
+    offset_v: float
+    size: int
+
+    def image_to_crop(self, uv: np.ndarray) -> np.ndarray:
+        uv = np.asarray(uv, dtype=np.float64)
+        return uv * self.scale + np.array([self.offset_u, self.offset_v])
+
+    def crop_to_image(self, uv: np.ndarray) -> np.ndarray:
+        uv = np.asarray(uv, dtype=np.float64)
+        return (uv - np.array([self.offset_u, self.offset_v])) / self.scale
+
+    def crop_intrinsics(self, K: np.ndarray) -> Intrinsics:
+        """Intrinsics of the crop seen as a (zoomed, shifted) image of the same camera."""
+        K = np.asarray(K, dtype=np.float64)
+        return Intrinsics(
+            K[0, 0] * self.scale,
+            K[1, 1] * self.scale,
+            K[0, 2] * self.scale + self.offset_u,
+            K[1, 2] * self.scale + self.offset_v,
+            self.size,
+            self.size,
+        )
+
+
+def crop_transform(bbox_xywh, size: int) -> CropTransform:
+    """Resize-and-pad: the box's longer side fills ``size`` px, the box is centred, the rest is padding."""
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    s = size / max(w, h)
+    return CropTransform(s, size / 2.0 - s * (x + w / 2.0), size / 2.0 - s * (y + h / 2.0), int(size))
+
+
+def square_box(bbox_xywh, scale: float = 1.0) -> tuple[float, float, float, float]:
+    """The square box of side ``scale * max(w, h)`` with the same centre."""
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    side = max(w, h) * scale
+    return x + w / 2.0 - side / 2.0, y + h / 2.0 - side / 2.0, side, side
+
+
+def bbox_center(bbox_xywh) -> np.ndarray:
+    x, y, w, h = (float(v) for v in bbox_xywh)
+    return np.array([x + w / 2.0, y + h / 2.0])
+
+
+def mask_to_bbox(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """Tight box (x, y, w, h) of a boolean mask, or None when the mask is empty."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) == 0:
+        return None
+    x0, x1, y0, y1 = int(xs.min()), int(xs.max()), int(ys.min()), int(ys.max())
+    return x0, y0, x1 - x0 + 1, y1 - y0 + 1
+
+
+# --- allocentric <-> egocentric ------------------------------------------------------------------
+
+
+def ray_direction(uv, K: np.ndarray) -> np.ndarray:
+    """Unit ray (OpenCV camera) through pixel ``uv``."""
+    d = np.linalg.inv(np.asarray(K, dtype=np.float64)) @ np.array([uv[0], uv[1], 1.0])
+    return d / np.linalg.norm(d)
+
+
+def virtual_to_camera_rotation(ray_cam: np.ndarray) -> np.ndarray:
+    """``R_virt2cam``: the smallest rotation taking the optical axis (0, 0, 1) onto ``ray_cam``."""
+    z = np.array([0.0, 0.0, 1.0])
+    r = np.asarray(ray_cam, dtype=np.float64)
+    r = r / np.linalg.norm(r)
+    axis = np.cross(z, r)
+    s, c = np.linalg.norm(axis), float(np.dot(z, r))
+    if s < 1e-12:
+        return np.eye(3)
+    k = axis / s
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
+
+
+def allocentric_to_egocentric(R_obj2virt: np.ndarray, ray_cam: np.ndarray) -> np.ndarray:
+    """Rotation seen by the crop's virtual camera -> rotation in the real camera."""
+    return virtual_to_camera_rotation(ray_cam) @ np.asarray(R_obj2virt, dtype=np.float64)
+
+
+def egocentric_to_allocentric(R_obj2cam: np.ndarray, ray_cam: np.ndarray) -> np.ndarray:
+    """Rotation in the real camera -> rotation seen along ``ray_cam``."""
+    return virtual_to_camera_rotation(ray_cam).T @ np.asarray(R_obj2cam, dtype=np.float64)
+
+
+def translation_on_ray(ray_cam: np.ndarray, depth: float) -> np.ndarray:
+    """The point on ``ray_cam`` at depth ``depth`` (its z), as a ``t_obj2cam``."""
+    r = np.asarray(ray_cam, dtype=np.float64)
+    return r * (depth / r[2])

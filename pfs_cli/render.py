@@ -1,0 +1,256 @@
+"""Offscreen rendering of a :class:`pfs_cli.mesh.Mesh` (pyrender, headless).
+
+* Poses are given in the OpenCV camera frame (``R_obj2cam``, ``t_obj2cam`` of
+  the ``norm`` mesh, norm units); the OpenGL flip happens here, through
+  :func:`pfs_cli.camera.opencv_to_opengl`, and nowhere else.
+* GL platform: ``PFS_GL_PLATFORM=egl|osmesa`` overrides; otherwise EGL when
+  libEGL is installed, else OSMesa. It must be chosen before OpenGL is
+  imported, so this module sets ``PYOPENGL_PLATFORM`` on import of pyrender.
+* One ``Renderer`` keeps one GL context and one scene per mesh; create it
+  lazily inside each worker process (never fork after a GL context exists).
+* Styles: ``grey`` (untextured, headlight-lit, as the paper's views) or
+  ``color`` (the mesh's own texture / vertex colours, grey where it has none).
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import math
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import Intrinsics, mask_to_bbox, opencv_to_opengl
+from .pose import Viewpoint, viewpoint_to_rotation
+
+DEFAULT_VIEW_ELEVATIONS_DEG = (0.0, 30.0)
+DEFAULT_VIEW_AZIMUTHS_DEG = (0.0, 60.0, 120.0, 180.0, 240.0, 300.0)
+VIEW_DISTANCE = 2.0  # camera distance for views, in units of the bounding-sphere radius (as the paper)
+
+
+class RenderError(RuntimeError):
+    """The renderer could not start or render; the message says what to install or set."""
+
+
+def gl_platform() -> str:
+    """The GL platform to use (see module doc); sets PYOPENGL_PLATFORM if unset."""
+    chosen = os.environ.get("PFS_GL_PLATFORM") or os.environ.get("PYOPENGL_PLATFORM")
+    if not chosen:
+        if ctypes.util.find_library("EGL"):
+            chosen = "egl"
+        elif ctypes.util.find_library("OSMesa"):
+            chosen = "osmesa"
+        else:
+            raise RenderError(
+                "no headless OpenGL found: install libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libgl1 "
+                "(EGL) or libosmesa6 (OSMesa), e.g. `make setup`"
+            )
+    if chosen not in ("egl", "osmesa"):
+        raise RenderError(f"PFS_GL_PLATFORM={chosen!r}: use egl or osmesa")
+    os.environ.setdefault("PYOPENGL_PLATFORM", chosen)
+    return os.environ["PYOPENGL_PLATFORM"]
+
+
+def _pyrender():
+    gl_platform()
+    import pyrender
+
+    return pyrender
+
+
+@dataclass
+class RenderResult:
+    color: np.ndarray  # (H, W, 3) uint8, black background
+    depth: np.ndarray  # (H, W) float32, camera z in norm units, 0 = background
+    mask: np.ndarray  # (H, W) bool
+
+    @property
+    def rgba(self) -> np.ndarray:
+        return np.dstack([self.color, (self.mask * 255).astype(np.uint8)])
+
+
+def fit_fov_deg(distance: float, margin: float = 1.0) -> float:
+    """Vertical field of view in which the unit bounding sphere fits at ``distance``."""
+    return math.degrees(2.0 * math.asin(min(1.0, margin / distance)))
+
+
+def viewpoint_pose(vp: Viewpoint, distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(R_obj2cam, t_obj2cam)`` of a camera at ``vp`` looking at the origin from ``distance``."""
+    return viewpoint_to_rotation(vp), np.array([0.0, 0.0, float(distance)])
+
+
+class Renderer:
+    """A reusable offscreen renderer. ``with Renderer() as r: ...`` or call :meth:`close`."""
+
+    def __init__(self):
+        self._gl = None
+        self._size = None
+        self._scenes: dict = {}  # (id(mesh), style) -> (scene, mesh_node, cam_node, light_nodes)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def close(self):
+        if self._gl is not None:
+            try:
+                self._gl.delete()
+            except Exception:
+                pass
+        self._gl = None
+        self._scenes.clear()
+
+    def _context(self, width: int, height: int):
+        pyrender = _pyrender()
+        if self._gl is None:
+            try:
+                self._gl = pyrender.OffscreenRenderer(width, height)
+            except Exception as e:
+                plat = os.environ.get("PYOPENGL_PLATFORM")
+                other = "osmesa" if plat == "egl" else "egl"
+                raise RenderError(
+                    f"cannot start the {plat} renderer ({type(e).__name__}: {str(e)[:100]}); "
+                    f"install the GL libraries (`make setup`) or set PFS_GL_PLATFORM={other}"
+                ) from None
+        elif (self._gl.viewport_width, self._gl.viewport_height) != (width, height):
+            self._gl.viewport_width, self._gl.viewport_height = width, height
+        return self._gl
+
+    def _scene(self, mesh, style: str):
+        key = (id(mesh), style)
+        if key in self._scenes:
+            return self._scenes[key]
+        if len(self._scenes) > 8:
+            self._scenes.clear()
+        pyrender = _pyrender()
+        tm = mesh.trimesh
+        if style == "grey":
+            pm = pyrender.Mesh.from_trimesh(tm, smooth=False)
+            for prim in pm.primitives:
+                prim.material = pyrender.MetallicRoughnessMaterial(
+                    baseColorFactor=(0.75, 0.75, 0.75, 1.0), metallicFactor=0.0, roughnessFactor=0.9, doubleSided=True
+                )
+                prim.color_0 = None
+                prim.texcoord_0 = None
+        elif style == "color":
+            kind = getattr(tm.visual, "kind", None)
+            pm = pyrender.Mesh.from_trimesh(tm, smooth=(kind == "vertex"))
+            for prim in pm.primitives:
+                if prim.material is not None:
+                    prim.material.doubleSided = True
+        else:
+            raise ValueError(f"unknown render style {style!r} (grey or color)")
+        ambient = (0.25, 0.25, 0.25) if style == "grey" else (0.4, 0.4, 0.4)
+        scene = pyrender.Scene(bg_color=(0.0, 0.0, 0.0, 0.0), ambient_light=ambient)
+        mesh_node = scene.add(pm)
+        cam_node = scene.add(pyrender.IntrinsicsCamera(1.0, 1.0, 0.5, 0.5, znear=0.01, zfar=100.0))
+        lights = [
+            scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.6)),  # headlight
+            scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.0)),  # from above-left
+        ]
+        self._scenes[key] = (scene, mesh_node, cam_node, lights)
+        return self._scenes[key]
+
+    def render(
+        self,
+        mesh,
+        R_obj2cam: np.ndarray,
+        t_obj2cam: np.ndarray,
+        intrinsics: Intrinsics,
+        style: str = "grey",
+        depth_only: bool = False,
+    ) -> RenderResult:
+        """Render the ``norm`` mesh at a pose (OpenCV camera, norm units) with given intrinsics."""
+        pyrender = _pyrender()
+        scene, _, cam_node, lights = self._scene(mesh, style)
+        cam_node.camera.fx, cam_node.camera.fy = intrinsics.fx, intrinsics.fy
+        cam_node.camera.cx, cam_node.camera.cy = intrinsics.cx, intrinsics.cy
+        # object pose in an OpenGL camera; the camera pose in the world (= object) frame is its inverse
+        R_gl, t_gl = opencv_to_opengl(R_obj2cam, t_obj2cam)
+        cam_pose = np.eye(4)
+        cam_pose[:3, :3] = R_gl.T
+        cam_pose[:3, 3] = -R_gl.T @ t_gl
+        scene.set_pose(cam_node, cam_pose)
+        scene.set_pose(lights[0], cam_pose)
+        up_left = cam_pose.copy()
+        tilt = _rot_x(math.radians(40.0)) @ _rot_y(math.radians(-35.0))
+        up_left[:3, :3] = cam_pose[:3, :3] @ tilt
+        scene.set_pose(lights[1], up_left)
+        gl = self._context(intrinsics.width, intrinsics.height)
+        flags = pyrender.RenderFlags.SKIP_CULL_FACES
+        try:
+            if depth_only:
+                depth = gl.render(scene, flags=flags | pyrender.RenderFlags.DEPTH_ONLY)
+                color = np.zeros((*depth.shape, 3), np.uint8)
+            else:
+                color, depth = gl.render(scene, flags=flags)
+        except Exception as e:
+            raise RenderError(f"render failed ({type(e).__name__}: {str(e)[:120]})") from None
+        depth = np.asarray(depth, dtype=np.float32)
+        mask = depth > 0
+        color = np.array(color[..., :3], dtype=np.uint8)
+        color[~mask] = 0
+        return RenderResult(color, depth, mask)
+
+    def render_viewpoint(
+        self,
+        mesh,
+        vp: Viewpoint,
+        size: int,
+        distance: float = VIEW_DISTANCE,
+        fov_deg: float | None = None,
+        style: str = "grey",
+    ) -> RenderResult:
+        """Render at a viewpoint, camera on the optical axis through the origin, square image."""
+        intr = Intrinsics.from_fov(size, size, fov_deg or fit_fov_deg(distance, margin=1.02))
+        R, t = viewpoint_pose(vp, distance)
+        return self.render(mesh, R, t, intr, style=style)
+
+    def render_views(
+        self,
+        mesh,
+        size: int,
+        elevations_deg=DEFAULT_VIEW_ELEVATIONS_DEG,
+        azimuths_deg=DEFAULT_VIEW_AZIMUTHS_DEG,
+        style: str = "grey",
+        tight: bool = True,
+        supersample: int = 2,
+    ) -> tuple[np.ndarray, list[Viewpoint]]:
+        """The views ring: elevation-major order (all azimuths at the first elevation, then the next).
+
+        Each view looks at the origin from :data:`VIEW_DISTANCE`; with ``tight`` it is cropped to the
+        object's box and resize-padded to ``size`` (as the paper's views). Returns
+        ``(views (V, size, size, 3) uint8, viewpoints)``.
+        """
+        from PIL import Image
+
+        from .images import resize_and_pad
+
+        render_size = max(size * supersample, 64)
+        out, vps = [], []
+        for e in elevations_deg:
+            for a in azimuths_deg:
+                vp = Viewpoint(a, e, 0.0)
+                res = self.render_viewpoint(mesh, vp, render_size, style=style)
+                img = Image.fromarray(res.color)
+                box = mask_to_bbox(res.mask) if tight else None
+                if box is not None:
+                    img = resize_and_pad(img, box, size)
+                else:
+                    img = img.resize((size, size), Image.BILINEAR)
+                out.append(np.asarray(img))
+                vps.append(vp)
+        return np.stack(out), vps
+
+
+def _rot_x(t):
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _rot_y(t):
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
