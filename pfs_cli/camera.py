@@ -23,6 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import PfsError
+
 # OpenCV <-> OpenGL camera axes: flip y and z. Its own inverse.
 _CV_GL = np.diag([1.0, -1.0, -1.0])
 
@@ -86,18 +88,22 @@ def project_points(points_obj: np.ndarray, R_obj2cam: np.ndarray, t_obj2cam: np.
 # --- boxes and crops ---------------------------------------------------------------------------
 
 
+class BoxError(PfsError):
+    """A box that does not fit its image."""
+
+
 def validate_bbox(bbox_xywh, image_width: int, image_height: int) -> tuple[float, float, float, float]:
-    """Check a box against an image; returns it as floats. Raises ValueError with the reason."""
+    """Check a box against an image; returns it as floats. Raises :class:`BoxError` with the reason."""
     try:
         x, y, w, h = (float(v) for v in bbox_xywh)
     except (TypeError, ValueError):
-        raise ValueError(f"box must be 4 numbers x,y,w,h, got {bbox_xywh!r}") from None
+        raise BoxError(f"box must be 4 numbers x,y,w,h, got {bbox_xywh!r}") from None
     if not all(math.isfinite(v) for v in (x, y, w, h)):
-        raise ValueError(f"box has non-finite values: {bbox_xywh!r}")
+        raise BoxError(f"box has non-finite values: {bbox_xywh!r}")
     if w < 2 or h < 2:
-        raise ValueError(f"box {x:g},{y:g},{w:g},{h:g} is smaller than 2 px")
+        raise BoxError(f"box {x:g},{y:g},{w:g},{h:g} is smaller than 2 px")
     if x + w <= 0 or y + h <= 0 or x >= image_width or y >= image_height:
-        raise ValueError(f"box {x:g},{y:g},{w:g},{h:g} lies outside the {image_width}x{image_height} image")
+        raise BoxError(f"box {x:g},{y:g},{w:g},{h:g} lies outside the {image_width}x{image_height} image")
     return x, y, w, h
 
 

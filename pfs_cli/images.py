@@ -11,12 +11,14 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import PfsError
+
 from .camera import crop_transform, mask_to_bbox
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
 
-class ImageError(ValueError):
+class ImageError(PfsError):
     """An image that cannot be used; the message names the file and the problem."""
 
 

@@ -21,13 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import PfsError
+
 UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
 DEFAULT_UP = "y"
 MAX_FACES = 5_000_000  # beyond this we refuse: rendering it on a CPU would take minutes
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".off", ".glb", ".gltf")
 
 
-class MeshError(ValueError):
+class MeshError(PfsError):
     """A mesh file that cannot be used; the message names the file, the problem and the fix."""
 
 
@@ -130,7 +132,7 @@ def _as_single_mesh(loaded, path: Path):
         geoms = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)]
         if not geoms:
             kinds = sorted({type(g).__name__ for g in loaded.geometry.values()})
-            raise MeshError(f"{path}: no triangle mesh inside (found {', '.join(kinds) or 'nothing'})")
+            raise MeshError(f"{path}: contains no triangle mesh ({'found ' + ', '.join(kinds) if kinds else 'empty, or not a mesh file'})")
         loaded = geoms[0] if len(geoms) == 1 else trimesh.util.concatenate(geoms)
     if isinstance(loaded, trimesh.PointCloud):
         raise MeshError(f"{path}: is a point cloud with no faces; pfs needs a surface mesh")

@@ -6,20 +6,24 @@
 * GL platform: ``PFS_GL_PLATFORM=egl|osmesa`` overrides; otherwise EGL when
   libEGL is installed, else OSMesa. It must be chosen before OpenGL is
   imported, so this module sets ``PYOPENGL_PLATFORM`` on import of pyrender.
-* One ``Renderer`` keeps one GL context and one scene per mesh; create it
-  lazily inside each worker process (never fork after a GL context exists).
+* All ``Renderer`` objects of a process share one GL context (created on the
+  first render, freed at exit); each keeps its own scenes. Create renderers
+  inside each worker process (never fork after a GL context exists).
 * Styles: ``grey`` (untextured, headlight-lit, as the paper's views) or
   ``color`` (the mesh's own texture / vertex colours, grey where it has none).
 """
 
 from __future__ import annotations
 
+import atexit
 import ctypes.util
 import math
 import os
 from dataclasses import dataclass
 
 import numpy as np
+
+from .errors import PfsError
 
 from .camera import Intrinsics, mask_to_bbox, opencv_to_opengl
 from .pose import Viewpoint, viewpoint_to_rotation
@@ -29,7 +33,7 @@ DEFAULT_VIEW_AZIMUTHS_DEG = (0.0, 60.0, 120.0, 180.0, 240.0, 300.0)
 VIEW_DISTANCE = 2.0  # camera distance for views, in units of the bounding-sphere radius (as the paper)
 
 
-class RenderError(RuntimeError):
+class RenderError(PfsError):
     """The renderer could not start or render; the message says what to install or set."""
 
 
@@ -63,7 +67,7 @@ def _pyrender():
 class RenderResult:
     color: np.ndarray  # (H, W, 3) uint8, black background
     depth: np.ndarray  # (H, W) float32, camera z in norm units, 0 = background
-    mask: np.ndarray  # (H, W) bool
+    mask: np.ndarray  # (H, W) bool: pixel centre covered (from the MSAA coverage; depth-only: depth > 0)
 
     @property
     def rgba(self) -> np.ndarray:
@@ -80,13 +84,43 @@ def viewpoint_pose(vp: Viewpoint, distance: float) -> tuple[np.ndarray, np.ndarr
     return viewpoint_to_rotation(vp), np.array([0.0, 0.0, float(distance)])
 
 
+_GL = None  # the process's one OffscreenRenderer
+
+
+def _shared_context(width: int, height: int):
+    global _GL
+    pyrender = _pyrender()
+    if _GL is None:
+        try:
+            _GL = pyrender.OffscreenRenderer(width, height)
+        except Exception as e:
+            plat = os.environ.get("PYOPENGL_PLATFORM")
+            other = "osmesa" if plat == "egl" else "egl"
+            raise RenderError(
+                f"cannot start the {plat} renderer ({type(e).__name__}: {str(e)[:100]}); "
+                f"install the GL libraries (`make setup`) or set PFS_GL_PLATFORM={other}"
+            ) from None
+        atexit.register(_delete_shared_context)
+    elif (_GL.viewport_width, _GL.viewport_height) != (width, height):
+        _GL.viewport_width, _GL.viewport_height = width, height
+    return _GL
+
+
+def _delete_shared_context():
+    global _GL
+    if _GL is not None:
+        try:
+            _GL.delete()
+        except Exception:
+            pass
+        _GL = None
+
+
 class Renderer:
     """A reusable offscreen renderer. ``with Renderer() as r: ...`` or call :meth:`close`."""
 
     def __init__(self):
-        self._gl = None
-        self._size = None
-        self._scenes: dict = {}  # (id(mesh), style) -> (scene, mesh_node, cam_node, light_nodes)
+        self._scenes: dict = {}  # (id(mesh), style) -> (mesh, scene, mesh_node, cam_node, light_nodes)
 
     def __enter__(self):
         return self
@@ -95,34 +129,17 @@ class Renderer:
         self.close()
 
     def close(self):
-        if self._gl is not None:
-            try:
-                self._gl.delete()
-            except Exception:
-                pass
-        self._gl = None
+        """Forget this renderer's scenes. The GL context is shared by the process and freed at exit
+        (pyrender's EGL delete calls eglTerminate, which would kill every other context too)."""
         self._scenes.clear()
 
     def _context(self, width: int, height: int):
-        pyrender = _pyrender()
-        if self._gl is None:
-            try:
-                self._gl = pyrender.OffscreenRenderer(width, height)
-            except Exception as e:
-                plat = os.environ.get("PYOPENGL_PLATFORM")
-                other = "osmesa" if plat == "egl" else "egl"
-                raise RenderError(
-                    f"cannot start the {plat} renderer ({type(e).__name__}: {str(e)[:100]}); "
-                    f"install the GL libraries (`make setup`) or set PFS_GL_PLATFORM={other}"
-                ) from None
-        elif (self._gl.viewport_width, self._gl.viewport_height) != (width, height):
-            self._gl.viewport_width, self._gl.viewport_height = width, height
-        return self._gl
+        return _shared_context(width, height)
 
     def _scene(self, mesh, style: str):
-        key = (id(mesh), style)
-        if key in self._scenes:
-            return self._scenes[key]
+        key = (id(mesh), style)  # the entry holds the mesh, so its id cannot be reused while cached
+        if key in self._scenes and self._scenes[key][0] is mesh:
+            return self._scenes[key][1:]
         if len(self._scenes) > 8:
             self._scenes.clear()
         pyrender = _pyrender()
@@ -151,8 +168,8 @@ class Renderer:
             scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.6)),  # headlight
             scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.0)),  # from above-left
         ]
-        self._scenes[key] = (scene, mesh_node, cam_node, lights)
-        return self._scenes[key]
+        self._scenes[key] = (mesh, scene, mesh_node, cam_node, lights)
+        return self._scenes[key][1:]
 
     def render(
         self,
@@ -185,14 +202,17 @@ class Renderer:
             if depth_only:
                 depth = gl.render(scene, flags=flags | pyrender.RenderFlags.DEPTH_ONLY)
                 color = np.zeros((*depth.shape, 3), np.uint8)
+                mask = depth > 0
             else:
-                color, depth = gl.render(scene, flags=flags)
+                rgba, depth = gl.render(scene, flags=flags | pyrender.RenderFlags.RGBA)
+                # the mask from the resolved alpha (coverage >= 1/2 of the 4 MSAA samples) is centred
+                # on the pixel; the depth buffer is blitted from one MSAA sample, about 0.3 px off
+                mask = rgba[..., 3] >= 128
+                color = np.array(rgba[..., :3], dtype=np.uint8)
+                color[~mask] = 0
         except Exception as e:
             raise RenderError(f"render failed ({type(e).__name__}: {str(e)[:120]})") from None
         depth = np.asarray(depth, dtype=np.float32)
-        mask = depth > 0
-        color = np.array(color[..., :3], dtype=np.uint8)
-        color[~mask] = 0
         return RenderResult(color, depth, mask)
 
     def render_viewpoint(

@@ -1,0 +1,5 @@
+"""`python -m pfs_cli` == `pfs`."""
+
+from .cli import main
+
+main()

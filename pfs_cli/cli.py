@@ -1,0 +1,294 @@
+"""The `pfs` command line: thin commands over the library, one error boundary.
+
+Every command imports its heavy parts (torch, trimesh, pyrender) lazily, so that
+``pfs --help`` is instant. User errors (:class:`pfs_cli.errors.PfsError`) are printed
+as one line on stderr with exit code 1; anything unexpected as one line with exit
+code 2 (set ``PFS_DEBUG=1`` for the traceback). Machine-readable output goes to
+stdout only with ``--json``; progress and summaries go to stderr.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    rich_markup_mode=None,
+    pretty_exceptions_enable=False,
+    help="pfs - Pose from Shape: the 3D orientation of any object in a photo, from its mesh.",
+)
+eval_app = typer.Typer(no_args_is_help=True, help="Measure accuracy: on a BOP-format dataset or a synthetic set.")
+app.add_typer(eval_app, name="eval")
+
+UpOpt = Annotated[str, typer.Option("--up", help="The mesh file's up axis: x, y, z, -x, -y or -z.")]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print the result as JSON on stdout (nothing else goes to stdout).")]
+
+
+def boundary(fn):
+    """The error boundary of a command: a user error is one line and exit 1, never a traceback."""
+
+    @functools.wraps(fn)
+    def run(*args, **kwargs):
+        from .errors import PfsError
+
+        try:
+            return fn(*args, **kwargs)
+        except PfsError as e:
+            print(f"error: {e}", file=sys.stderr)
+            raise typer.Exit(1) from None
+        except KeyboardInterrupt:
+            print("interrupted", file=sys.stderr)
+            raise typer.Exit(130) from None
+        except (typer.Exit, typer.Abort):
+            raise
+        except Exception as e:
+            if os.environ.get("PFS_DEBUG"):
+                raise
+            print(f"internal error: {type(e).__name__}: {e} (set PFS_DEBUG=1 for the traceback)", file=sys.stderr)
+            raise typer.Exit(2) from None
+
+    return run
+
+
+def _console():
+    from rich.console import Console
+
+    return Console(stderr=True, highlight=False)
+
+
+def _floats(text: str, what: str) -> list[float]:
+    from .errors import PfsError
+
+    try:
+        vals = [float(v) for v in text.replace(" ", "").split(",") if v != ""]
+    except ValueError:
+        raise PfsError(f"{what}: expected comma-separated numbers, got {text!r}") from None
+    if not vals:
+        raise PfsError(f"{what}: expected at least one number, got {text!r}")
+    return vals
+
+
+def write_json_atomic(path: Path, obj) -> None:
+    """Write JSON through a temporary file and a rename: never a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        tmp.write_text(json.dumps(obj, indent=2) + "\n")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+# ------------------------------------------------------------------------------------------------
+@app.command("render-views")
+@boundary
+def render_views_cmd(
+    mesh_path: Annotated[Path, typer.Argument(metavar="MESH", help="Mesh file: OBJ, PLY, STL, OFF, GLB or glTF.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the PNGs and views.json.")],
+    azimuths: Annotated[str, typer.Option(help="View azimuths in degrees, comma-separated.")] = "0,60,120,180,240,300",
+    elevations: Annotated[str, typer.Option(help="View elevations in degrees, comma-separated.")] = "0,30",
+    size: Annotated[int, typer.Option(help="View size in pixels (square).")] = 224,
+    style: Annotated[str, typer.Option(help="grey (untextured, as the network's views) or color (the mesh's own).")] = "grey",
+    tight: Annotated[bool, typer.Option(help="Crop each view to the object's box and resize-pad, as the network sees it.")] = True,
+    up: UpOpt = "y",
+    as_json: JsonOpt = False,
+):
+    """Render the views ring of a mesh (the paper's 12 views by default): PNGs plus views.json."""
+    import tempfile
+    import time
+
+    from PIL import Image
+
+    from .camera import Intrinsics
+    from .errors import PfsError
+    from .mesh import load_mesh
+    from .pose import CONVENTION_ID
+    from .render import VIEW_DISTANCE, Renderer, fit_fov_deg, viewpoint_pose
+
+    azs, els = _floats(azimuths, "--azimuths"), _floats(elevations, "--elevations")
+    if not 8 <= size <= 4096:
+        raise PfsError(f"--size {size}: use 8 to 4096 px")
+    if style not in ("grey", "color"):
+        raise PfsError(f"--style {style!r}: use grey or color")
+    if any(abs(e) > 90 for e in els):
+        raise PfsError(f"--elevations {elevations}: elevations must be in [-90, 90] deg")
+    t0 = time.perf_counter()
+    mesh = load_mesh(mesh_path, up=up)
+    out.mkdir(parents=True, exist_ok=True)
+    intr = Intrinsics.from_fov(size, size, fit_fov_deg(VIEW_DISTANCE, margin=1.02))
+    cameras = []
+    with Renderer() as r, tempfile.TemporaryDirectory(dir=out, prefix=".render-views-") as tmp:
+        views, vps = _progress_views(r, mesh, size, els, azs, style, tight)
+        names = []
+        for i, (img, vp) in enumerate(zip(views, vps)):
+            name = f"view_{i:02d}_e{vp.elevation_deg:+04.0f}_a{vp.azimuth_deg:03.0f}.png"
+            Image.fromarray(img).save(Path(tmp) / name)
+            names.append(name)
+            R, t = viewpoint_pose(vp, VIEW_DISTANCE)
+            R_orig, t_orig = mesh.pose_to_orig(R, t / mesh.scale)
+            cameras.append(
+                {
+                    "file": name,
+                    "viewpoint": vp.as_dict(),
+                    "R_obj2cam": R_orig.tolist(),
+                    "t_obj2cam": t_orig.tolist(),
+                    "distance_radii": VIEW_DISTANCE,
+                    "intrinsics": intr.as_dict(),
+                    "tight_crop": tight,
+                }
+            )
+        meta = {
+            "mesh": str(mesh_path),
+            "mesh_sha256": mesh.sha256,
+            "up": up,
+            "convention": CONVENTION_ID,
+            "style": style,
+            "size": size,
+            "order": "elevation-major: all azimuths at the first elevation, then the next",
+            "note": "R_obj2cam/t_obj2cam map the mesh file's coordinates (its units) to the OpenCV camera of each "
+            "view before the tight crop; with tight_crop the PNG is that render cropped to the object's box",
+            "views": cameras,
+        }
+        for name in names:
+            os.replace(Path(tmp) / name, out / name)
+    write_json_atomic(out / "views.json", meta)
+    dt = time.perf_counter() - t0
+    if as_json:
+        print(json.dumps(meta))
+    else:
+        _console().print(f"[green]wrote[/] {len(names)} views of {mesh_path.name} ({len(mesh.faces):,} faces) "
+                         f"to {out}/ in {dt:.2f} s")
+
+
+def _progress_views(renderer, mesh, size, els, azs, style, tight):
+    """render_views with a progress bar on a terminal."""
+    import numpy as np
+
+    from rich.progress import Progress
+
+    total = len(els) * len(azs)
+    imgs, vps = [], []
+    with Progress(console=_console(), transient=True, disable=not sys.stderr.isatty()) as bar:
+        task = bar.add_task("rendering views", total=total)
+        for e in els:
+            v, p = renderer.render_views(mesh, size, elevations_deg=[e], azimuths_deg=azs, style=style, tight=tight)
+            imgs.extend(v)
+            vps.extend(p)
+            bar.advance(task, len(azs))
+    return np.stack(imgs), vps
+
+
+# ------------------------------------------------------------------------------------------------
+@app.command("overlay")
+@boundary
+def overlay_cmd(
+    image_path: Annotated[Path, typer.Argument(metavar="IMAGE", help="The photo.")],
+    mesh_path: Annotated[Path, typer.Argument(metavar="MESH", help="The object's mesh file.")],
+    pose: Annotated[Path, typer.Option("--pose", help="A pose record (JSON written by `pfs predict`, docs/OUTPUT.md).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Output image (PNG or JPEG).")],
+    bbox: Annotated[Optional[str], typer.Option(help="Override the record's box: x,y,w,h in pixels.")] = None,
+    intrinsics: Annotated[Optional[str], typer.Option(help="Camera fx,fy,cx,cy in pixels (else the record's, else assumed).")] = None,
+    side_by_side: Annotated[bool, typer.Option("--side-by-side", help="Write photo | overlay | mesh alone.")] = False,
+    up: Annotated[Optional[str], typer.Option("--up", help="Mesh up axis (default: the record's, else y).")] = None,
+):
+    """Draw the mesh in a given pose over the photo (shaded, semi-transparent, with a contour)."""
+    from .camera import Intrinsics, validate_bbox
+    from .images import load_image, save_image_atomic
+    from .mesh import load_mesh
+    from .overlay import PoseFileError, draw_overlay, pose_from_record
+    from .render import Renderer
+
+    record = _read_pose_record(pose)
+    photo = load_image(image_path)
+    mesh = load_mesh(mesh_path, up=up or record.get("up") or "y")
+    if bbox is not None:
+        record = {**record, "bbox": list(validate_bbox(_floats(bbox, "--bbox"), photo.width, photo.height)), "frame": "allocentric"}
+        if "viewpoint" not in record:
+            raise PoseFileError(f"{pose}: missing field 'viewpoint' (needed with --bbox)")
+    elif record.get("bbox") is not None:
+        try:
+            validate_bbox(record["bbox"], photo.width, photo.height)
+        except ValueError as e:
+            raise PoseFileError(f"{pose}: bbox does not fit {image_path} ({e})") from None
+    intr = None
+    if intrinsics is not None:
+        fx, fy, cx, cy = _four(intrinsics, "--intrinsics")
+        intr = Intrinsics(fx, fy, cx, cy, photo.width, photo.height)
+    with Renderer() as r:
+        R, t, intr_used = pose_from_record(record, mesh, (photo.width, photo.height), r, intrinsics=intr, source=str(pose))
+        img = draw_overlay(photo, mesh, R, t, intr_used, r, side_by_side=side_by_side)
+    save_image_atomic(img, out)
+    _console().print(f"[green]wrote[/] {out}")
+
+
+def _four(text: str, what: str) -> tuple[float, float, float, float]:
+    from .errors import PfsError
+
+    vals = _floats(text, what)
+    if len(vals) != 4:
+        raise PfsError(f"{what}: expected 4 numbers, got {len(vals)} in {text!r}")
+    return tuple(vals)
+
+
+def _read_pose_record(path: Path) -> dict:
+    from .overlay import PoseFileError
+
+    if not path.exists():
+        raise PoseFileError(f"{path}: no such file")
+    try:
+        rec = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise PoseFileError(f"{path}: not valid JSON ({e})") from None
+    if isinstance(rec, list) and len(rec) == 1:
+        rec = rec[0]
+    if not isinstance(rec, dict):
+        raise PoseFileError(f"{path}: expected one JSON object (a pfs-pose/1 record)")
+    return rec
+
+
+# ------------------------------------------------------------------------------------------------
+def _not_built(what: str, issue: str):
+    from .errors import PfsError
+
+    raise PfsError(f"`pfs {what}` is not built yet ({issue}); nothing was done")
+
+
+@app.command("embed-shape")
+@boundary
+def embed_shape_cmd(mesh_path: Annotated[Path, typer.Argument(metavar="MESH")]):
+    """Encode a mesh once and cache its shape embedding (not built yet)."""
+    _not_built("embed-shape", "the network issue")
+
+
+@app.command("predict")
+@boundary
+def predict_cmd(images: Annotated[Path, typer.Argument(metavar="IMAGE_OR_DIR")], mesh: Annotated[Path, typer.Argument(metavar="MESH_OR_EMBEDDING")]):
+    """Estimate the object's pose in a photo or a folder of photos (not built yet)."""
+    _not_built("predict", "the network issue")
+
+
+@app.command("train")
+@boundary
+def train_cmd():
+    """Train a model on meshes (not built yet)."""
+    _not_built("train", "the training issue")
+
+
+# ------------------------------------------------------------------------------------------------
+def main() -> None:
+    """Console-script entry point."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

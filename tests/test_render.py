@@ -1,0 +1,98 @@
+"""Real offscreen renders checked against pose.py + camera.py projections."""
+
+import numpy as np
+import pytest
+import trimesh
+
+from conftest import iou, rasterize
+from pfs_cli.camera import (
+    Intrinsics,
+    allocentric_to_egocentric,
+    crop_transform,
+    project_points,
+    ray_direction,
+    translation_on_ray,
+)
+from pfs_cli.mesh import load_mesh
+from pfs_cli.pose import Viewpoint, viewpoint_to_rotation
+from pfs_cli.render import VIEW_DISTANCE, gl_platform
+
+K = Intrinsics(520.0, 515.0, 330.0, 235.0, 640, 480)
+
+VIEWPOINTS = [Viewpoint(0, 0, 0), Viewpoint(35, 12, 0), Viewpoint(120, 40, -25), Viewpoint(250, -20, 60), Viewpoint(300, 75, 170)]
+
+
+def test_platform_is_headless():
+    assert gl_platform() in ("egl", "osmesa")
+
+
+@pytest.mark.parametrize("vp", VIEWPOINTS, ids=str)
+@pytest.mark.parametrize("where", [(330, 235), (520, 110), (90, 400)], ids=["centre", "top-right", "bottom-left"])
+def test_render_then_project_silhouettes_agree(renderer, horse_path, vp, where):
+    """The key consistency test: renderer and pose/camera maths agree on where the object is."""
+    mesh = load_mesh(horse_path)
+    ray = ray_direction(where, K.K)
+    R = allocentric_to_egocentric(viewpoint_to_rotation(vp), ray)
+    t = translation_on_ray(ray, 3.2)  # the horse about 250 px tall
+    res = renderer.render(mesh, R, t, K, style="color")
+    proj = rasterize(project_points(mesh.vertices, R, t, K.K), mesh.faces, K.width, K.height)
+    assert res.mask.sum() > 2000
+    assert iou(res.mask, proj) > 0.98
+
+
+def test_render_into_an_off_centre_crop_matches_the_crop_of_the_projection(renderer, horse_path):
+    mesh = load_mesh(horse_path)
+    R = viewpoint_to_rotation(Viewpoint(80, 20, 10))
+    t = np.array([1.2, -0.8, 5.0])
+    uv = project_points(mesh.vertices, R, t, K.K)
+    box = (uv[:, 0].min(), uv[:, 1].min(), np.ptp(uv[:, 0]), np.ptp(uv[:, 1]))
+    ct = crop_transform(box, 160)
+    res = renderer.render(mesh, R, t, ct.crop_intrinsics(K.K), style="grey")
+    proj = rasterize(ct.image_to_crop(uv), mesh.faces, 160, 160)
+    assert iou(res.mask, proj) > 0.98
+    ys, xs = np.nonzero(res.mask)
+    assert max(np.ptp(xs), np.ptp(ys)) >= 155  # the box's longer side fills the crop
+
+
+def test_depth_is_camera_z_in_norm_units(renderer, tmp_path):
+    trimesh.creation.box(extents=[2, 2, 2]).export(tmp_path / "cube.obj")
+    cube = load_mesh(tmp_path / "cube.obj", up="z")  # radius sqrt(3): half-side 1/sqrt(3) after normalising
+    res = renderer.render_viewpoint(cube, Viewpoint(0, 0, 0), 64, distance=3.0)
+    assert res.depth[32, 32] == pytest.approx(3.0 - 1 / np.sqrt(3), abs=1e-3)
+    assert res.depth[0, 0] == 0 and not res.mask[0, 0]
+
+
+def test_views_ring_turns_with_the_object(renderer, horse_path):
+    mesh = load_mesh(horse_path)
+    views, vps = renderer.render_views(mesh, 64)
+    assert views.shape == (12, 64, 64, 3) and views.dtype == np.uint8
+    assert [(v.elevation_deg, v.azimuth_deg) for v in vps[:7]] == [(0, a) for a in range(0, 360, 60)] + [(30, 0)]
+    masks = views.max(axis=3) > 0
+    for i in range(12):  # tight: the object's longer side fills the view
+        ys, xs = np.nonzero(masks[i])
+        assert max(np.ptp(xs), np.ptp(ys)) >= 60
+    for i in range(5):  # neighbouring azimuths look different
+        assert iou(masks[i], masks[i + 1]) < 0.9
+    # the views are grey: no colour
+    px = views[masks]
+    assert np.abs(px.astype(int) - px.mean(axis=1, keepdims=True)).max() <= 2
+
+
+def test_views_are_rotated_renders_of_the_mesh(renderer, horse_path):
+    """View at azimuth a == the mesh turned by -a about +Z seen from azimuth 0."""
+    mesh = load_mesh(horse_path)
+    a = 60.0
+    res_a = renderer.render_viewpoint(mesh, Viewpoint(a, 0, 0), 96, distance=VIEW_DISTANCE)
+    turned = load_mesh(horse_path)
+    c, s = np.cos(np.radians(-a)), np.sin(np.radians(-a))
+    turned.trimesh.apply_transform(np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]))
+    res_0 = renderer.render_viewpoint(turned, Viewpoint(0, 0, 0), 96, distance=VIEW_DISTANCE)
+    assert iou(res_a.mask, res_0.mask) > 0.97
+
+
+def test_color_style_keeps_the_texture(renderer, horse_path):
+    mesh = load_mesh(horse_path)
+    res = renderer.render_viewpoint(mesh, Viewpoint(90, 10, 0), 128, style="color")
+    px = res.color[res.mask].astype(float)
+    brownish = (px[:, 0] > px[:, 2] + 20).mean()
+    assert brownish > 0.5
