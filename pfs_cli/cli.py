@@ -257,24 +257,268 @@ def _read_pose_record(path: Path) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------
-def _not_built(what: str, issue: str):
-    from .errors import PfsError
+WeightsOpt = Annotated[
+    Optional[str], typer.Option("--weights", "-w", help="Shipped weights name or a .pt file (default: pfs-mv-default).")
+]
+Bf16Opt = Annotated[bool, typer.Option("--bf16/--fp32", help="bfloat16 autocast on the CPU (faster; see benchmarks/).")]
 
-    raise PfsError(f"`pfs {what}` is not built yet ({issue}); nothing was done")
+
+def _predictor(weights, bf16, batch_size=32):
+    from .predict import Predictor
+
+    p = Predictor(weights, bf16=bf16, batch_size=batch_size)
+    if not p.trained:
+        print(f"warning: weights {p.weights_id['name']} are {p.weights_id['kind']}: the poses are not meaningful",
+              file=sys.stderr)
+    return p
 
 
 @app.command("embed-shape")
 @boundary
-def embed_shape_cmd(mesh_path: Annotated[Path, typer.Argument(metavar="MESH")]):
-    """Encode a mesh once and cache its shape embedding (not built yet)."""
-    _not_built("embed-shape", "the network issue")
+def embed_shape_cmd(
+    mesh_path: Annotated[Path, typer.Argument(metavar="MESH", help="Mesh file: OBJ, PLY, STL, OFF, GLB or glTF.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Embedding file to write (.npz).")],
+    weights: WeightsOpt = None,
+    up: UpOpt = "y",
+    bf16: Bf16Opt = False,
+    as_json: JsonOpt = False,
+):
+    """Encode a mesh once (views or points) and save its shape embedding, for many predictions."""
+    import time
+
+    from .embedding import save_embedding
+    from .mesh import load_mesh
+
+    if out.suffix != ".npz":
+        from .embedding import EmbeddingError
+
+        raise EmbeddingError(f"{out}: embedding files end in .npz; choose an .npz output path")
+    predictor = _predictor(weights, bf16)
+    t0 = time.perf_counter()
+    mesh = load_mesh(mesh_path, up=up)
+    emb = predictor.embed_mesh(mesh)
+    save_embedding(emb, out)
+    dt = time.perf_counter() - t0
+    info = {"embedding": str(out), "mesh": str(mesh_path), "mesh_sha256": mesh.sha256, "weights": predictor.weights_id,
+            "encoder": predictor.config.encoder, "dim": 0 if emb.feature is None else int(emb.feature.size), "seconds": round(dt, 3)}
+    if as_json:
+        print(json.dumps(info))
+    else:
+        _console().print(f"[green]wrote[/] {out} ({info['encoder']}, {info['dim']} values) in {dt:.2f} s")
+
+
+def _list_images(path: Path):
+    """(image files, skipped non-image files) of a folder, sorted; or the one file."""
+    from .images import IMAGE_SUFFIXES, ImageError
+
+    if not path.exists():
+        raise ImageError(f"{path}: no such file or folder")
+    if path.is_file():
+        return [path], []
+    files = sorted(p for p in path.iterdir() if p.is_file() and not p.name.startswith("."))
+    images = [p for p in files if p.suffix.lower() in IMAGE_SUFFIXES]
+    if not images:
+        raise ImageError(f"{path}: no images in this folder (looked for {', '.join(IMAGE_SUFFIXES)})")
+    return images, [p for p in files if p.suffix.lower() not in IMAGE_SUFFIXES]
+
+
+def _intrinsics_option(text: str | None):
+    """``fx,fy,cx,cy`` or a JSON file with fx, fy, cx, cy (or K) -> a function of the image size."""
+    from .camera import Intrinsics
+    from .errors import PfsError
+
+    if text is None:
+        return None
+    p = Path(text)
+    if p.suffix.lower() == ".json":
+        if not p.is_file():
+            raise PfsError(f"{p}: no such intrinsics file")
+        try:
+            d = json.loads(p.read_text())
+            if "K" in d or "cam_K" in d:
+                K = d.get("K", d.get("cam_K"))
+                K = [float(v) for v in (K if len(K) == 9 else sum(K, []))]
+                vals = (K[0], K[4], K[2], K[5])
+            else:
+                vals = tuple(float(d[k]) for k in ("fx", "fy", "cx", "cy"))
+        except (ValueError, KeyError, TypeError) as e:
+            raise PfsError(f"{p}: expected fx, fy, cx, cy (or a 3x3 K) in JSON ({type(e).__name__}: {e})") from None
+    else:
+        vals = _four(text, "--intrinsics")
+    if min(vals[0], vals[1]) <= 0:
+        raise PfsError(f"--intrinsics: focal lengths must be positive, got {vals}")
+    return lambda w, h: Intrinsics(vals[0], vals[1], vals[2], vals[3], w, h)
 
 
 @app.command("predict")
 @boundary
-def predict_cmd(images: Annotated[Path, typer.Argument(metavar="IMAGE_OR_DIR")], mesh: Annotated[Path, typer.Argument(metavar="MESH_OR_EMBEDDING")]):
-    """Estimate the object's pose in a photo or a folder of photos (not built yet)."""
-    _not_built("predict", "the network issue")
+def predict_cmd(
+    images: Annotated[Path, typer.Argument(metavar="IMAGE_OR_DIR", help="A photo, or a folder of photos.")],
+    shape: Annotated[Path, typer.Argument(metavar="MESH_OR_EMBEDDING", help="The object's mesh, or an .npz from `pfs embed-shape`.")],
+    bbox: Annotated[Optional[str], typer.Option(help="Object box x,y,w,h in pixels, or a JSON/CSV file of boxes per image. "
+                                                "Default: the alpha box of an RGBA image, else the whole image.")] = None,
+    weights: WeightsOpt = None,
+    top_k: Annotated[int, typer.Option("--top-k", help="Number of alternative viewpoints to report.")] = 3,
+    overlay_dir: Annotated[Optional[Path], typer.Option("--overlay-dir", help="Write <image>_overlay.png here for each image.")] = None,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Write the result: JSON for one image, JSON Lines for a folder.")] = None,
+    intrinsics: Annotated[Optional[str], typer.Option(help="Camera fx,fy,cx,cy in pixels (or a JSON file): then R_obj2cam is "
+                                                      "egocentric and t_obj2cam is estimated.")] = None,
+    up: UpOpt = "y",
+    batch_size: Annotated[int, typer.Option(help="Images per forward pass.")] = 32,
+    bf16: Bf16Opt = False,
+    as_json: JsonOpt = False,
+):
+    """Estimate the object's pose in a photo or a folder of photos."""
+    import time
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from .camera import validate_bbox
+    from .embedding import is_embedding_path, load_embedding
+    from .errors import PfsError
+    from .images import alpha_bbox, load_image, save_image_atomic
+    from .mesh import load_mesh
+    from .predict import pose_record, read_boxes_file
+
+    t_start = time.perf_counter()
+    files, skipped = _list_images(images)
+    single = images.is_file()
+    if top_k < 1:
+        raise PfsError(f"--top-k {top_k}: must be at least 1")
+    box_for = None
+    if bbox is not None:
+        bp = Path(bbox)
+        if bp.suffix.lower() in (".json", ".csv", ".txt"):
+            table = read_boxes_file(bp)
+            box_for = lambda f: (table.get(f.name), f"file:{bp.name}")  # noqa: E731
+        else:
+            fixed = _four(bbox, "--bbox")
+            box_for = lambda f: (fixed, "given")  # noqa: E731
+    intr_for = _intrinsics_option(intrinsics)
+    predictor = _predictor(weights, bf16, batch_size)
+    t0 = time.perf_counter()
+    if is_embedding_path(shape):
+        emb = load_embedding(shape)
+        predictor.check_embedding(emb, str(shape))
+        mesh_source = {"mesh": emb.meta["mesh"]["path"], "embedding": str(shape), "mesh_sha256": emb.meta["mesh"]["sha256"]}
+        up = emb.meta["mesh"]["up"]
+    else:
+        mesh = load_mesh(shape, up=up)
+        emb = predictor.embed_mesh(mesh)
+        mesh_source = {"mesh": str(shape), "embedding": None, "mesh_sha256": mesh.sha256}
+    embed_ms = (time.perf_counter() - t0) * 1000
+    if overlay_dir is not None and predictor.mesh_for(emb) is None:
+        raise PfsError(f"{shape}: the embedding's mesh {emb.meta['mesh']['path']} is gone or changed; "
+                       "pass the mesh itself to draw overlays")
+
+    records, failures = [], []
+    console = _console()
+    progress = Progress(TextColumn("predicting"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                        console=console, transient=True, disable=single or not sys.stderr.isatty())
+    with progress:
+        task = progress.add_task("predict", total=len(files))
+        for s in range(0, len(files), batch_size):
+            batch = []
+            t_load = time.perf_counter()
+            for f in files[s : s + batch_size]:
+                try:
+                    img = load_image(f, keep_alpha=True)
+                    source = "full-image"
+                    box = None
+                    if box_for is not None:
+                        box, source = box_for(f)
+                        if box is None:
+                            raise PfsError(f"{f}: no box for this image in {bbox}")
+                    elif img.mode == "RGBA":
+                        box, source = alpha_bbox(img), "alpha"
+                        if box is None:
+                            box, source = (0, 0, img.width, img.height), "full-image"
+                    if box is None:
+                        box = (0, 0, img.width, img.height)
+                    box = validate_bbox(box, img.width, img.height)
+                    img = img.convert("RGB")
+                    K = intr_for(img.width, img.height) if intr_for else None
+                    batch.append((f, img, box, source, K))
+                except PfsError as e:
+                    failures.append((f, str(e)))
+                    progress.advance(task)
+            if not batch:
+                continue
+            load_ms = (time.perf_counter() - t_load) * 1000 / len(batch)
+            t_net = time.perf_counter()
+            ests = predictor.predict([b[1] for b in batch], [b[2] for b in batch], emb,
+                                     intrinsics=[b[4] for b in batch], top_k=top_k)
+            net_ms = (time.perf_counter() - t_net) * 1000 / len(batch)
+            for (f, img, box, source, K), est in zip(batch, ests):
+                rec = pose_record(est, image=str(f), image_size=img.size, mesh_source=mesh_source,
+                                  weights_id=predictor.weights_id, bbox_source=source, intrinsics=K,
+                                  intrinsics_source="given" if K is not None else None, up=up,
+                                  timing_ms={"load": load_ms, "network_and_placement": net_ms,
+                                             "embed_shape_once": embed_ms})
+                if overlay_dir is not None:
+                    ov = overlay_dir / f"{f.stem}_overlay.png"
+                    try:
+                        _draw_prediction_overlay(predictor, emb, img, est, K, ov)
+                        rec["overlay"] = str(ov)
+                    except PfsError as e:
+                        failures.append((f, f"overlay: {e}"))
+                records.append(rec)
+                progress.advance(task)
+
+    if out is not None:
+        if single and records:
+            write_json_atomic(out, records[0])
+        else:
+            _write_jsonl_atomic(out, records)
+    if as_json:
+        if single and records:
+            print(json.dumps(records[0], indent=2))
+        else:
+            for r in records:
+                print(json.dumps(r))
+    elif out is None and single and records:
+        print(json.dumps(records[0], indent=2))
+    total = time.perf_counter() - t_start
+    if single and failures:
+        raise PfsError(failures[0][1])
+    if not single:
+        console.print(f"{len(records)} of {len(files)} images predicted in {total:.1f} s"
+                      + (f", {len(skipped)} non-image files skipped" if skipped else ""))
+    for f, why in failures:
+        print(f"failed: {why}" if str(f) in why else f"failed: {f}: {why}", file=sys.stderr)
+    if failures:
+        raise typer.Exit(1)
+
+
+def _draw_prediction_overlay(predictor, emb, img, est, K, path):
+    from .images import save_image_atomic
+    from .overlay import draw_overlay
+    from .placement import assumed_intrinsics, place_in_box
+
+    mesh = predictor.mesh_for(emb)
+    if est.t_norm2cam is not None and K is not None:
+        R, t, intr = est.R_norm2cam, est.t_norm2cam, K
+    else:
+        intr = assumed_intrinsics(img.width, img.height)
+        R, t = place_in_box(mesh, est.R_norm2cam, est.bbox, intr, predictor.renderer)
+    save_image_atomic(draw_overlay(img, mesh, R, t, intr, predictor.renderer), path)
+
+
+def _write_jsonl_atomic(path: Path, records) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in records))
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _not_built(what: str, issue: str):
+    from .errors import PfsError
+
+    raise PfsError(f"`pfs {what}` is not built yet ({issue}); nothing was done")
 
 
 @app.command("train")

@@ -241,29 +241,34 @@ class Renderer:
     ) -> tuple[np.ndarray, list[Viewpoint]]:
         """The views ring: elevation-major order (all azimuths at the first elevation, then the next).
 
-        Each view looks at the origin from :data:`VIEW_DISTANCE`; with ``tight`` it is cropped to the
-        object's box and resize-padded to ``size`` (as the paper's views). Returns
-        ``(views (V, size, size, 3) uint8, viewpoints)``.
+        Returns ``(views (V, size, size, 3) uint8, viewpoints)``; see :meth:`render_view_list`.
+        """
+        vps = [Viewpoint(a, e, 0.0) for e in elevations_deg for a in azimuths_deg]
+        return self.render_view_list(mesh, vps, size, style=style, tight=tight, supersample=supersample), vps
+
+    def render_view_list(self, mesh, viewpoints, size: int, style: str = "grey", tight: bool = True, supersample: int = 2) -> np.ndarray:
+        """Views at the given viewpoints, each looking at the origin from :data:`VIEW_DISTANCE`.
+
+        With ``tight`` each view is cropped to the object's box and resize-padded to ``size``
+        (as the paper's views); otherwise the whole bounding sphere fits the view.
+        Returns (V, size, size, 3) uint8, black background.
         """
         from PIL import Image
 
         from .images import resize_and_pad
 
         render_size = max(size * supersample, 64)
-        out, vps = [], []
-        for e in elevations_deg:
-            for a in azimuths_deg:
-                vp = Viewpoint(a, e, 0.0)
-                res = self.render_viewpoint(mesh, vp, render_size, style=style)
-                img = Image.fromarray(res.color)
-                box = mask_to_bbox(res.mask) if tight else None
-                if box is not None:
-                    img = resize_and_pad(img, box, size)
-                else:
-                    img = img.resize((size, size), Image.BILINEAR)
-                out.append(np.asarray(img))
-                vps.append(vp)
-        return np.stack(out), vps
+        out = []
+        for vp in viewpoints:
+            res = self.render_viewpoint(mesh, vp, render_size, style=style)
+            img = Image.fromarray(res.color)
+            box = mask_to_bbox(res.mask) if tight else None
+            if box is not None:
+                img = resize_and_pad(img, box, size)
+            else:
+                img = img.resize((size, size), Image.BILINEAR)
+            out.append(np.asarray(img))
+        return np.stack(out)
 
 
 def _rot_x(t):

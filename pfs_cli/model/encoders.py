@@ -1,0 +1,83 @@
+"""Image and shape encoders of Pose from Shape.
+
+Inputs here are already normalised (see :func:`pfs_cli.model.posenet.normalise_images`);
+the encoders are plain networks. Parameter names mirror the original
+PoseFromShape checkpoints (see ORIGINAL_CHECKPOINT.md):
+
+* :class:`ImageEncoder` is itself a ResNet-18 (keys ``img_encoder.conv1...``,
+  ``img_encoder.fc``), fc ``8 * width -> img_feature_dim`` (1024 in the paper).
+* :class:`MultiViewEncoder` holds ONE ResNet-18 ``render_encoder`` shared by all
+  views (keys ``shape_encoder.render_encoder.*``), fc ``8 * width -> F``; the
+  per-view features are concatenated in view order: ``[view0 | view1 | ...]``.
+* :class:`PointNetEncoder` is PointNet's shared MLP 3-64-128-1024 with BN, ReLU
+  except after the last layer, then a max-pool over points (keys
+  ``shape_encoder.conv1..3``, ``bn1..3``).
+
+The shape-less Baseline ("none") has no shape encoder at all.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from .resnet import ResNet18
+
+
+class ImageEncoder(ResNet18):
+    """Query crops [B, 3, H, W] -> image features [B, img_feature_dim]."""
+
+    def __init__(self, img_feature_dim: int = 1024, base_width: int = 64):
+        super().__init__(out_dim=img_feature_dim, base_width=base_width)
+        self.img_feature_dim = int(img_feature_dim)
+
+
+class MultiViewEncoder(nn.Module):
+    """Rendered views [B, V, 3, S, S] -> shape features [B, V * F] (one shared ResNet-18)."""
+
+    def __init__(self, n_views: int = 12, view_feature_dim: int = 256, base_width: int = 64):
+        super().__init__()
+        self.n_views = int(n_views)
+        self.view_feature_dim = int(view_feature_dim)
+        self.render_encoder = ResNet18(out_dim=view_feature_dim, base_width=base_width)
+
+    @property
+    def out_dim(self) -> int:
+        return self.n_views * self.view_feature_dim
+
+    def encode_views(self, views: Tensor) -> Tensor:
+        """[B, V, 3, S, S] -> per-view features [B, V, F]."""
+        if views.dim() != 5 or views.shape[1] != self.n_views or views.shape[2] != 3:
+            raise ValueError(f"views must be [B, {self.n_views}, 3, S, S], got {list(views.shape)}")
+        b, v = views.shape[:2]
+        feats = self.render_encoder(views.reshape(b * v, *views.shape[2:]))
+        return feats.reshape(b, v, self.view_feature_dim)
+
+    def forward(self, views: Tensor) -> Tensor:
+        """[B, V, 3, S, S] -> [B, V * F], views concatenated in order (as the original)."""
+        return self.encode_views(views).flatten(1)
+
+
+class PointNetEncoder(nn.Module):
+    """Surface points [B, 3, N] -> shape features [B, 1024] (PointNet, max-pooled)."""
+
+    out_dim = 1024
+
+    def __init__(self):
+        super().__init__()
+        self.conv1 = nn.Conv1d(3, 64, 1)
+        self.conv2 = nn.Conv1d(64, 128, 1)
+        self.conv3 = nn.Conv1d(128, 1024, 1)
+        self.bn1 = nn.BatchNorm1d(64)
+        self.bn2 = nn.BatchNorm1d(128)
+        self.bn3 = nn.BatchNorm1d(1024)
+        self.relu = nn.ReLU(inplace=True)
+
+    def forward(self, points: Tensor) -> Tensor:
+        """[B, 3, N] -> [B, 1024]."""
+        if points.dim() != 3 or points.shape[1] != 3:
+            raise ValueError(f"points must be [B, 3, N], got {list(points.shape)}")
+        x = self.relu(self.bn1(self.conv1(points)))
+        x = self.relu(self.bn2(self.conv2(x)))
+        x = self.bn3(self.conv3(x))  # no ReLU after the last layer
+        return torch.amax(x, dim=2)

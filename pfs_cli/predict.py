@@ -1,0 +1,236 @@
+"""Images + a shape -> pose estimates, batched.
+
+:class:`Predictor` loads weights once, embeds a mesh once (:meth:`Predictor.embed_mesh`)
+and predicts batches of crops (:meth:`Predictor.predict`). The network's viewpoint is
+allocentric (seen along the ray through the box centre); with intrinsics it is turned
+into the egocentric ``R_obj2cam`` and a translation is fitted to the box
+(:func:`pfs_cli.placement.place_in_box`). Poses are reported in the mesh FILE's frame
+and units (see :mod:`pfs_cli.mesh`). Records: :func:`pose_record`, docs/OUTPUT.md.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .camera import Intrinsics, allocentric_to_egocentric, bbox_center, ray_direction, translation_on_ray
+from .embedding import EmbeddingError, ShapeEmbedding, embedding_meta
+from .errors import PfsError
+from .images import resize_and_pad
+from .pose import CONVENTION_ID, Viewpoint, viewpoint_to_rotation
+
+RECORD_SCHEMA = "pfs-pose/1"
+
+
+@dataclass
+class PoseEstimate:
+    """One prediction. Rotations map the mesh file's coordinates to the camera (OpenCV)."""
+
+    viewpoint: Viewpoint  # allocentric, of the up-aligned mesh (pfs-v1)
+    confidence: dict  # per angle: softmax probability of the chosen bin
+    alternatives: list  # top-k [{"viewpoint": {...}, "score": p}], best first
+    R_obj2cam: np.ndarray  # 3x3; egocentric when intrinsics were given, else allocentric
+    t_obj2cam: np.ndarray | None  # (3,) file units, or None
+    frame: str  # "egocentric" | "allocentric"
+    t_note: str  # how t was obtained, or why it is missing
+    bbox: tuple  # (x, y, w, h) used for the crop
+    R_norm2cam: np.ndarray = field(repr=False, default=None)  # for drawing: pose of the norm mesh
+    t_norm2cam: np.ndarray | None = field(repr=False, default=None)  # norm units
+
+
+class Predictor:
+    """Weights loaded once; ``embed_mesh`` then ``predict`` as often as needed."""
+
+    def __init__(self, weights: str | None = None, device: str = "cpu", bf16: bool = False, batch_size: int = 32):
+        from .weights import load_weights
+
+        t0 = time.perf_counter()
+        lw = load_weights(weights, device=device)
+        self.model, self.config, self.device = lw.model, lw.config, device
+        prov = lw.manifest.get("provenance", {}) or {}
+        self.weights_id = {**lw.id.as_dict(), "kind": str(prov.get("kind", "unknown"))}
+        self.trained = self.weights_id["kind"] not in ("random init", "smoke")
+        self.bf16 = bool(bf16)
+        self.batch_size = int(batch_size)
+        self._renderer = None
+        self.load_seconds = time.perf_counter() - t0
+
+    @property
+    def renderer(self):
+        if self._renderer is None:
+            from .render import Renderer
+
+            self._renderer = Renderer()
+        return self._renderer
+
+    # -- shape ------------------------------------------------------------------------------
+    def embed_mesh(self, mesh) -> ShapeEmbedding:
+        """Render the views (or sample points) of a loaded Mesh and encode them once."""
+        import torch
+
+        cfg = self.config
+        feature = None
+        if cfg.encoder == "mv":
+            vps = [Viewpoint(a, e, 0.0) for a, e in zip(cfg.view_azimuths_deg, cfg.view_elevations_deg)]
+            views = self.renderer.render_view_list(mesh, vps, cfg.view_size_px, style="grey", tight=True)
+            x = torch.from_numpy(views).permute(0, 3, 1, 2).float().div_(255.0).unsqueeze(0)
+        elif cfg.encoder == "pc":
+            x = torch.from_numpy(mesh.sample_points(cfg.n_points, seed=0).T.copy()).unsqueeze(0)
+        if cfg.encoder != "none":
+            with torch.inference_mode(), self._autocast():
+                feature = self.model.encode_shape(x.to(self.device)).float()[0].cpu().numpy()
+        return ShapeEmbedding(feature, embedding_meta(mesh, self.weights_id, cfg), mesh=mesh)
+
+    def check_embedding(self, emb: ShapeEmbedding, source: str = "embedding") -> None:
+        if emb.weights_sha256 != self.weights_id["sha256"]:
+            raise EmbeddingError(
+                f"{source}: made with weights {emb.meta['weights'].get('name')} ({emb.weights_sha256[:12]}...), "
+                f"not the loaded {self.weights_id['name']} ({self.weights_id['sha256'][:12]}...); "
+                "re-run `pfs embed-shape` with these weights"
+            )
+        if emb.meta.get("encoder") != self.config.encoder:
+            raise EmbeddingError(f"{source}: encoder {emb.meta.get('encoder')} does not match the weights' {self.config.encoder}")
+
+    def mesh_for(self, emb: ShapeEmbedding):
+        """The Mesh behind an embedding: kept in memory, or reloaded from its recorded path if unchanged."""
+        if emb.mesh is None:
+            from .mesh import MeshError, load_mesh
+
+            m = emb.meta["mesh"]
+            try:
+                mesh = load_mesh(m["path"], up=m["up"])
+            except MeshError:
+                return None
+            if mesh.sha256 != m["sha256"]:
+                return None
+            emb.mesh = mesh
+        return emb.mesh
+
+    # -- images -----------------------------------------------------------------------------
+    def crops(self, images, bboxes_xywh):
+        """PIL images + boxes -> float tensor [B, 3, S, S] in [0, 1] (resize-and-pad)."""
+        import torch
+
+        size = self.config.image_size_px
+        arr = np.stack([np.asarray(resize_and_pad(im, box, size)) for im, box in zip(images, bboxes_xywh)])
+        return torch.from_numpy(arr).permute(0, 3, 1, 2).float().div_(255.0)
+
+    def _autocast(self):
+        from .model import autocast_context
+
+        return autocast_context(self.device, self.bf16)
+
+    def predict(self, images, bboxes_xywh, embedding: ShapeEmbedding, intrinsics=None, top_k: int = 3) -> list[PoseEstimate]:
+        """Predict a batch. ``intrinsics``: None, or one :class:`Intrinsics` (or None) per image."""
+        import torch
+
+        from .model import decode_viewpoints
+
+        if len(images) != len(bboxes_xywh):
+            raise ValueError("one box per image")
+        self.check_embedding(embedding)
+        feat = None
+        if embedding.feature is not None:
+            feat = torch.from_numpy(embedding.feature).to(self.device)
+        decoded_all = []
+        for s in range(0, len(images), self.batch_size):
+            x = self.crops(images[s : s + self.batch_size], bboxes_xywh[s : s + self.batch_size]).to(self.device)
+            with torch.inference_mode(), self._autocast():
+                out = self.model(x, feat)
+            decoded_all.append(decode_viewpoints(out, self.config, top_k=top_k))
+        R_orig2canon, _, _ = embedding.mesh_frame
+        intrinsics = intrinsics if intrinsics is not None else [None] * len(images)
+        results = []
+        i = 0
+        for dec in decoded_all:
+            for j in range(len(dec)):
+                rec = dec.record(j)
+                vp = dec.viewpoint(j)
+                results.append(self._place(vp, rec, bboxes_xywh[i], intrinsics[i], embedding, R_orig2canon))
+                i += 1
+        return results
+
+    def _place(self, vp, rec, bbox, intr, emb, R_orig2canon) -> PoseEstimate:
+        R_allo = viewpoint_to_rotation(vp)
+        if intr is None:
+            return PoseEstimate(vp, rec["confidence"], rec["alternatives"], R_allo @ R_orig2canon, None, "allocentric",
+                                "no intrinsics given: the rotation is relative to the ray through the box centre; "
+                                "pass --intrinsics for R_obj2cam in the camera frame and a translation",
+                                tuple(bbox), R_allo, None)
+        _, center, scale = emb.mesh_frame
+        mesh = self.mesh_for(emb)
+        if mesh is not None:
+            from .placement import place_in_box
+
+            R_n, t_n = place_in_box(mesh, R_allo, bbox, intr, self.renderer)
+            note = "estimated: the mesh rendered in the predicted rotation, moved along the box ray until it fills the box"
+        else:
+            ray = ray_direction(bbox_center(bbox), intr.K)
+            R_n = allocentric_to_egocentric(R_allo, ray)
+            t_n = translation_on_ray(ray, 0.5 * (intr.fx + intr.fy) * 2.0 / max(bbox[2], bbox[3]))
+            note = "estimated roughly from the bounding sphere (the mesh file was not found to fit the box exactly)"
+        t_center = t_n / scale  # file units
+        return PoseEstimate(vp, rec["confidence"], rec["alternatives"], R_n @ R_orig2canon, t_center - R_n @ center,
+                            "egocentric", note, tuple(bbox), R_n, t_n)
+
+
+def pose_record(est: PoseEstimate, *, image: str, image_size, mesh_source: dict, weights_id: dict, bbox_source: str,
+                intrinsics: Intrinsics | None, intrinsics_source: str | None, up: str, timing_ms: dict) -> dict:
+    """The ``pfs-pose/1`` record of one image (docs/OUTPUT.md, docs/pose.schema.json)."""
+    return {
+        "schema": RECORD_SCHEMA,
+        "image": image,
+        "image_size": [int(image_size[0]), int(image_size[1])],
+        **mesh_source,
+        "up": up,
+        "bbox": [float(v) for v in est.bbox],
+        "bbox_source": bbox_source,
+        "viewpoint": est.viewpoint.as_dict(),
+        "confidence": {k: float(v) for k, v in est.confidence.items()},
+        "alternatives": est.alternatives,
+        "frame": est.frame,
+        "R_obj2cam": np.asarray(est.R_obj2cam).tolist(),
+        "t_obj2cam": None if est.t_obj2cam is None else [float(v) for v in est.t_obj2cam],
+        "t_note": est.t_note,
+        "intrinsics": None if intrinsics is None else intrinsics.as_dict(),
+        "intrinsics_source": intrinsics_source,
+        "weights": weights_id,
+        "convention": CONVENTION_ID,
+        "timing_ms": {k: round(float(v), 2) for k, v in timing_ms.items()},
+    }
+
+
+class BoxesError(PfsError):
+    """A boxes file (JSON or CSV) that cannot be read."""
+
+
+def read_boxes_file(path: Path) -> dict[str, tuple]:
+    """``{image file name: (x, y, w, h)}`` from JSON (``{"a.jpg": [x, y, w, h]}``) or CSV (``a.jpg,x,y,w,h``)."""
+    import csv
+    import json
+
+    if not path.is_file():
+        raise BoxesError(f"{path}: no such boxes file")
+    out = {}
+    try:
+        if path.suffix.lower() == ".json":
+            data = json.loads(path.read_text())
+            if not isinstance(data, dict):
+                raise ValueError("expected an object {image: [x, y, w, h]}")
+            items = data.items()
+        else:
+            rows = [r for r in csv.reader(path.read_text().splitlines()) if r and not r[0].startswith("#")]
+            if rows and rows[0][0].strip().lower() in ("image", "file", "name"):
+                rows = rows[1:]
+            items = [(r[0], r[1:5]) for r in rows]
+        for name, box in items:
+            vals = [float(v) for v in box]
+            if len(vals) != 4:
+                raise ValueError(f"{name}: expected 4 numbers")
+            out[Path(str(name).strip()).name] = tuple(vals)
+    except (ValueError, IndexError, UnicodeDecodeError) as e:
+        raise BoxesError(f"{path}: cannot read boxes ({e}); use JSON {{\"img.jpg\": [x, y, w, h]}} or CSV img.jpg,x,y,w,h") from None
+    return out

@@ -1,0 +1,201 @@
+"""`pfs embed-shape` and `pfs predict` end to end on real files (random-init weights: the
+poses are not meaningful; what is tested is the plumbing, schema, frames and failures)."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import jsonschema
+import numpy as np
+import pytest
+from PIL import Image
+from typer.testing import CliRunner
+
+from conftest import ROOT, SAMPLES
+from pfs_cli.cli import app
+
+runner = CliRunner()
+SCHEMA = json.loads((ROOT / "docs" / "pose.schema.json").read_text())
+PHOTOS = SAMPLES / "photos"
+
+
+def run(*args):
+    return runner.invoke(app, [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    from pfs_cli.model import ModelConfig
+    from pfs_cli.weights import make_random_weights
+
+    d = tmp_path_factory.mktemp("w")
+    cfg = ModelConfig(resnet_width=8, image_size_px=64, view_size_px=32)
+    a = make_random_weights(d / "a.pt", cfg, seed=1, name="test-a")
+    b = make_random_weights(d / "b.pt", cfg, seed=2, name="test-b")
+    pc = make_random_weights(d / "pc.pt", ModelConfig(encoder="pc", resnet_width=8, image_size_px=64, n_points=256), seed=3)
+    none = make_random_weights(d / "none.pt", ModelConfig(encoder="none", resnet_width=8, image_size_px=64), seed=4)
+    return {"a": a, "b": b, "pc": pc, "none": none}
+
+
+def test_single_image_json_follows_the_schema(weights, horse_path):
+    gt = json.loads((PHOTOS / "horse_00.json").read_text())
+    res = run("predict", PHOTOS / "horse_00.jpg", horse_path, "--weights", weights["a"], "--json",
+              "--bbox", ",".join(map(str, gt["bbox"])), "--top-k", 4)
+    assert res.exit_code == 0, res.output
+    rec = json.loads(res.stdout)
+    jsonschema.validate(rec, SCHEMA)
+    assert rec["frame"] == "allocentric" and rec["t_obj2cam"] is None and "intrinsics" in rec["t_note"]
+    assert len(rec["alternatives"]) == 4 and rec["alternatives"][0]["viewpoint"] == pytest.approx(rec["viewpoint"])
+    assert rec["weights"]["kind"] == "random init" and "not meaningful" in res.stderr
+    assert rec["bbox"] == gt["bbox"] and rec["bbox_source"] == "given"
+
+
+def test_rotation_is_reported_in_the_mesh_file_frame(weights, horse_path):
+    """R_obj2cam == viewpoint rotation composed with the up-axis turn (here --up y)."""
+    from pfs_cli.mesh import up_rotation
+    from pfs_cli.pose import Viewpoint, viewpoint_to_rotation
+
+    for up in ("y", "z"):
+        rec = json.loads(run("predict", PHOTOS / "horse_01.jpg", horse_path, "--weights", weights["a"], "--json", "--up", up).stdout)
+        R = viewpoint_to_rotation(Viewpoint.from_dict(rec["viewpoint"])) @ up_rotation(up)
+        assert np.allclose(rec["R_obj2cam"], R, atol=1e-9)
+
+
+def test_intrinsics_give_an_egocentric_pose_that_fills_the_box(weights, horse_path, renderer):
+    from pfs_cli.camera import Intrinsics, mask_to_bbox
+    from pfs_cli.mesh import load_mesh
+
+    gt = json.loads((PHOTOS / "horse_02.json").read_text())
+    k = gt["intrinsics"]
+    res = run("predict", PHOTOS / "horse_02.jpg", horse_path, "--weights", weights["a"], "--json",
+              "--bbox", ",".join(map(str, gt["bbox"])), "--intrinsics", f"{k['fx']},{k['fy']},{k['cx']},{k['cy']}")
+    assert res.exit_code == 0, res.output
+    rec = json.loads(res.stdout)
+    jsonschema.validate(rec, SCHEMA)
+    assert rec["frame"] == "egocentric" and rec["intrinsics_source"] == "given"
+    mesh = load_mesh(horse_path)
+    R_n, t_c = mesh.pose_from_orig(np.array(rec["R_obj2cam"]), np.array(rec["t_obj2cam"]))
+    mask = renderer.render(mesh, R_n, t_c * mesh.scale, Intrinsics(**k)).mask
+    x, y, w, h = mask_to_bbox(mask)
+    assert np.allclose([x + w / 2, y + h / 2], [gt["bbox"][0] + gt["bbox"][2] / 2, gt["bbox"][1] + gt["bbox"][3] / 2], atol=3)
+    assert np.hypot(w, h) == pytest.approx(np.hypot(gt["bbox"][2], gt["bbox"][3]), rel=0.03)
+
+
+def test_embedding_file_gives_the_same_result_as_the_mesh(tmp_path, weights, horse_path):
+    emb = tmp_path / "horse.npz"
+    res = run("embed-shape", horse_path, "--out", emb, "--weights", weights["a"], "--json")
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["dim"] == 12 * 256
+    direct = json.loads(run("predict", PHOTOS / "horse_03.jpg", horse_path, "--weights", weights["a"], "--json").stdout)
+    cached = json.loads(run("predict", PHOTOS / "horse_03.jpg", emb, "--weights", weights["a"], "--json").stdout)
+    for key in ("viewpoint", "confidence", "mesh_sha256"):
+        assert cached[key] == pytest.approx(direct[key])
+    assert np.allclose(cached["R_obj2cam"], direct["R_obj2cam"], atol=1e-9)
+    assert [a["viewpoint"] for a in cached["alternatives"]] == [a["viewpoint"] for a in direct["alternatives"]]
+    assert cached["embedding"] == str(emb)
+
+
+def test_embedding_made_with_other_weights_is_refused(tmp_path, weights, horse_path):
+    emb = tmp_path / "horse.npz"
+    assert run("embed-shape", horse_path, "--out", emb, "--weights", weights["a"]).exit_code == 0
+    res = subprocess.run([sys.executable, "-m", "pfs_cli", "predict", str(PHOTOS / "horse_00.jpg"), str(emb),
+                          "--weights", str(weights["b"])], capture_output=True, text=True)
+    assert res.returncode == 1 and "made with weights test-a" in res.stderr and "Traceback" not in res.stderr
+    (tmp_path / "fake.npz").write_bytes(b"PK\x03\x04 not really")
+    res = run("predict", PHOTOS / "horse_00.jpg", tmp_path / "fake.npz", "--weights", weights["a"])
+    assert res.exit_code == 1 and "not a pfs embedding file" in res.output
+
+
+@pytest.mark.parametrize("kind", ["pc", "none"])
+def test_point_cloud_and_shape_less_weights_predict(weights, horse_path, kind):
+    res = run("predict", PHOTOS / "horse_00.jpg", horse_path, "--weights", weights[kind], "--json")
+    assert res.exit_code == 0, res.output
+    jsonschema.validate(json.loads(res.stdout), SCHEMA)
+
+
+def test_folder_keeps_going_past_bad_files_and_reports_them(tmp_path, weights, horse_path):
+    d = tmp_path / "photos"
+    d.mkdir()
+    for i in range(3):
+        shutil.copy(PHOTOS / f"horse_{i:02d}.jpg", d)
+    (d / "corrupt.jpg").write_bytes((PHOTOS / "horse_00.jpg").read_bytes()[:300])
+    (d / "notes.png").write_text("this is not a picture")
+    (d / "readme.txt").write_text("skipped: not an image suffix")
+    out = tmp_path / "poses.jsonl"
+    res = subprocess.run([sys.executable, "-m", "pfs_cli", "predict", str(d), str(horse_path), "--weights", str(weights["a"]),
+                          "--out", str(out), "--overlay-dir", str(tmp_path / "ov")], capture_output=True, text=True)
+    assert res.returncode == 1, res.stderr
+    failed = [line for line in res.stderr.splitlines() if line.startswith("failed:")]
+    assert len(failed) == 2 and any("corrupt.jpg" in f for f in failed) and any("notes.png" in f for f in failed)
+    assert "Traceback" not in res.stderr and "3 of 5 images predicted" in res.stderr
+    records = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [r["image"].split("/")[-1] for r in records] == ["horse_00.jpg", "horse_01.jpg", "horse_02.jpg"]
+    for r in records:
+        jsonschema.validate(r, SCHEMA)
+        assert Image.open(r["overlay"]).size == (640, 480)
+
+
+def test_folder_json_lines_on_stdout_and_boxes_file(tmp_path, weights, horse_path):
+    boxes = {f"horse_{i:02d}.jpg": json.loads((PHOTOS / f"horse_{i:02d}.json").read_text())["bbox"] for i in range(4)}
+    (tmp_path / "boxes.json").write_text(json.dumps(boxes))
+    res = run("predict", PHOTOS, horse_path, "--weights", weights["a"], "--json", "--bbox", tmp_path / "boxes.json")
+    # the folder's *_mask.png files have no box in the file: reported as failures, the rest predicted
+    lines = [json.loads(line) for line in res.stdout.splitlines()]
+    assert {r["image"].split("/")[-1] for r in lines} == set(boxes)
+    assert all(r["bbox"] == boxes[r["image"].split("/")[-1]] for r in lines)
+    assert res.exit_code == 1 and res.output.count("no box for this image") == 4
+
+
+def test_rgba_crop_uses_its_alpha_box(tmp_path, weights, horse_path):
+    rgb = np.asarray(Image.open(PHOTOS / "horse_01.jpg"))
+    mask = np.asarray(Image.open(PHOTOS / "horse_01_mask.png")) > 127
+    Image.fromarray(np.dstack([rgb, (mask * 255).astype(np.uint8)])).save(tmp_path / "cut.png")
+    rec = json.loads(run("predict", tmp_path / "cut.png", horse_path, "--weights", weights["a"], "--json").stdout)
+    assert rec["bbox_source"] == "alpha"
+    assert rec["bbox"] == json.loads((PHOTOS / "horse_01.json").read_text())["bbox"]
+
+
+BAD = {
+    "wrong box": (["--bbox", "700,10,50,50"], "outside"),
+    "box not numbers": (["--bbox", "1,2,3"], "expected 4 numbers"),
+    "missing image": (None, "no such file"),
+    "default weights not shipped": (["--weights", "pfs-mv-default"], "pfs-mv-default"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_predict_input_is_one_line(tmp_path, weights, horse_path, case):
+    extra, fragment = BAD[case]
+    from pfs_cli.weights import list_shipped_weights
+
+    if case == "default weights not shipped" and list_shipped_weights():
+        pytest.skip("default weights are shipped")
+    image = tmp_path / "none.jpg" if extra is None else PHOTOS / "horse_00.jpg"
+    args = ["predict", str(image), str(horse_path)] + (extra or []) + ([] if case.startswith("default") else ["--weights", str(weights["a"])])
+    res = subprocess.run([sys.executable, "-m", "pfs_cli", *args], capture_output=True, text=True)
+    lines = [ln for ln in res.stderr.splitlines() if not ln.startswith("warning:")]
+    assert res.returncode == 1 and len(lines) == 1 and fragment in lines[0] and "Traceback" not in res.stderr, res.stderr
+
+
+def test_wrong_weights_files_are_refused_with_one_line(tmp_path, weights, horse_path):
+    bad_hash = tmp_path / "h.pt"
+    shutil.copy(weights["a"], bad_hash)
+    manifest = json.loads(weights["a"].with_suffix(".json").read_text())
+    manifest["weights_file"] = "h.pt"
+    manifest["sha256"] = "0" * 64
+    bad_hash.with_suffix(".json").write_text(json.dumps(manifest))
+    wrong_arch = tmp_path / "arch.pt"
+    shutil.copy(weights["pc"], wrong_arch)
+    m2 = json.loads(weights["a"].with_suffix(".json").read_text())  # claims 'mv' for a 'pc' state dict
+    m2["weights_file"] = "arch.pt"
+    from pfs_cli.weights import file_sha256
+
+    m2["sha256"] = file_sha256(wrong_arch)
+    wrong_arch.with_suffix(".json").write_text(json.dumps(m2))
+    not_weights = tmp_path / "text.pt"
+    not_weights.write_text("hello")
+    for path, fragment in ((bad_hash, "sha256"), (wrong_arch, "arch.pt"), (not_weights, "text.pt")):
+        res = subprocess.run([sys.executable, "-m", "pfs_cli", "predict", str(PHOTOS / "horse_00.jpg"), str(horse_path),
+                              "--weights", str(path)], capture_output=True, text=True)
+        assert res.returncode == 1 and len(res.stderr.strip().splitlines()) == 1 and fragment in res.stderr, res.stderr
