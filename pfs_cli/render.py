@@ -260,7 +260,13 @@ class Renderer:
         render_size = max(size * supersample, 64)
         out = []
         for vp in viewpoints:
-            res = self.render_viewpoint(mesh, vp, render_size, style=style)
+            if style == "grey":  # shaded from the depth map: one depth-only pass, several times faster than lit
+                intr = Intrinsics.from_fov(render_size, render_size, fit_fov_deg(VIEW_DISTANCE, margin=1.02))
+                R, t = viewpoint_pose(vp, VIEW_DISTANCE)
+                res = self.render(mesh, R, t, intr, depth_only=True)
+                res.color = shade_depth(res.depth, intr)
+            else:
+                res = self.render_viewpoint(mesh, vp, render_size, style=style)
             img = Image.fromarray(res.color)
             box = mask_to_bbox(res.mask) if tight else None
             if box is not None:
@@ -269,6 +275,58 @@ class Renderer:
                 img = img.resize((size, size), Image.BILINEAR)
             out.append(np.asarray(img))
         return np.stack(out)
+
+
+def shade_depth(depth: np.ndarray, intr: Intrinsics, ambient: float = 0.25, light: float = 0.7) -> np.ndarray:
+    """Grey Lambert shading (headlight plus a light from above-left) computed from a depth map.
+
+    Normals come from the back-projected depth, with per-pixel one-sided differences that
+    avoid stepping across depth edges. Returns (H, W, 3) uint8, black where depth is 0.
+    """
+    h, w = depth.shape
+    out = np.zeros((h, w, 3), np.uint8)
+    box = mask_to_bbox(depth > 0)
+    if box is None:
+        return out
+    x0, y0 = max(box[0] - 1, 0), max(box[1] - 1, 0)
+    x1, y1 = min(box[0] + box[2] + 1, w), min(box[1] + box[3] + 1, h)
+    z = depth[y0:y1, x0:x1].astype(np.float32)
+    mask = z > 0
+    u = ((np.arange(x0, x1) + 0.5 - intr.cx) / intr.fx).astype(np.float32)
+    v = ((np.arange(y0, y1) + 0.5 - intr.cy) / intr.fy).astype(np.float32)
+    P = np.stack([u[None, :] * z, v[:, None] * z, z], axis=2)  # camera points, OpenCV
+    far = np.float32(1e9)
+
+    def grad(axis):
+        d = np.diff(P, axis=axis)  # d[k] = P[k+1] - P[k]
+        m = mask.astype(np.float32)
+        pad = [(0, 0)] * 3
+        pad[axis] = (1, 0)
+        bwd = np.pad(d, pad, mode="edge")  # P[k] - P[k-1]
+        pad[axis] = (0, 1)
+        fwd = np.pad(d, pad, mode="edge")  # P[k+1] - P[k]
+        mpad = [(0, 0)] * 2
+        mpad[axis] = (1, 1)
+        mm = np.pad(m, mpad)
+        sl_next = [slice(None)] * 2
+        sl_prev = [slice(None)] * 2
+        sl_next[axis], sl_prev[axis] = slice(2, None), slice(0, -2)
+        zf = np.abs(fwd[..., 2]) + (1 - mm[tuple(sl_next)]) * far
+        zb = np.abs(bwd[..., 2]) + (1 - mm[tuple(sl_prev)]) * far
+        return np.where((zf <= zb)[..., None], fwd, bwd)
+
+    n = np.cross(grad(1), grad(0))
+    n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-12)
+    view = -P / np.maximum(np.linalg.norm(P, axis=2, keepdims=True), 1e-12)
+    facing = np.sum(n * view, axis=2)
+    n *= np.where(facing < 0, -1.0, 1.0).astype(np.float32)[..., None]  # face the camera (no culling)
+    above_left = np.array([-0.45, -0.6, -0.66], np.float32)
+    above_left /= np.linalg.norm(above_left)
+    shade = ambient + light * np.abs(facing) + 0.3 * np.clip(n @ above_left, 0, 1)
+    grey = np.clip(shade * (0.75 * 255.0), 0, 255).astype(np.uint8)
+    grey[~mask] = 0
+    out[y0:y1, x0:x1] = grey[..., None]
+    return out
 
 
 def _rot_x(t):
