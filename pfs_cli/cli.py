@@ -515,6 +515,67 @@ def _write_jsonl_atomic(path: Path, records) -> None:
             tmp.unlink()
 
 
+@eval_app.command("bop")
+@boundary
+def eval_bop_cmd(
+    dataset: Annotated[Path, typer.Argument(metavar="DATASET_DIR", help="A BOP-format dataset folder (models/, test/...).")],
+    split: Annotated[str, typer.Option(help="Split folder inside the dataset.")] = "test",
+    objects: Annotated[Optional[str], typer.Option(help="Object ids, comma-separated (default: all with models).")] = None,
+    min_visib: Annotated[float, typer.Option("--min-visib", help="Keep instances with visib_fract at least this.")] = 0.8,
+    box: Annotated[str, typer.Option(help="Boxes: gt_visib (the paper's protocol), gt_obj, or a JSON file of boxes.")] = "gt_visib",
+    weights: WeightsOpt = None,
+    baseline_weights: Annotated[Optional[str], typer.Option("--baseline-weights", help="Also evaluate these weights "
+                                                            "(e.g. the shape-less Baseline) on the same instances.")] = None,
+    random_shape: Annotated[bool, typer.Option("--random-shape/--no-random-shape", help="Also run with each instance given "
+                                               "another object's mesh: what the 3D model adds.")] = False,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Folder for report.json, report.md and the plots.")] = None,
+    bf16: Bf16Opt = False,
+    as_json: JsonOpt = False,
+):
+    """Accuracy on a BOP-format dataset (real photos, ground-truth poses): Acc_pi/6, MedErr, ADD(-S)-0.1d."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from .bop import run_bop_eval
+    from .errors import PfsError
+
+    obj_ids = None
+    if objects:
+        try:
+            obj_ids = [int(v) for v in objects.split(",") if v.strip()]
+        except ValueError:
+            raise PfsError(f"--objects {objects!r}: expected comma-separated integers") from None
+    if not 0.0 <= min_visib <= 1.0:
+        raise PfsError(f"--min-visib {min_visib}: must be in [0, 1]")
+    predictor = _predictor(weights, bf16)
+    extra = {"baseline": _predictor(baseline_weights, bf16)} if baseline_weights else None
+    console = _console()
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                  console=console, transient=True, disable=not sys.stderr.isatty()) as bar:
+        tasks = {}
+
+        def progress(stage, done, total):
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done, total=total)
+
+        summary = run_bop_eval(dataset, predictor, split=split, objects=obj_ids, min_visib=min_visib, box=box,
+                               out_dir=out, random_shape=random_shape, extra_predictors=extra, progress=progress)
+    if as_json:
+        print(json.dumps(summary))
+    else:
+        console.print(f"{summary['n_instances']} instances: Acc_pi/6 {_pct(summary['acc_pi6'])}, "
+                      f"MedErr {_num(summary['median_err_deg'])} deg, ADD(-S)-0.1d {_pct(summary['add_01d'])}"
+                      + (f"; report in {out}/" if out else ""))
+
+
+def _pct(v):
+    return "n/a" if v is None else f"{v:.1f}%"
+
+
+def _num(v):
+    return "n/a" if v is None else f"{v:.1f}"
+
+
 def _not_built(what: str, issue: str):
     from .errors import PfsError
 

@@ -166,7 +166,7 @@ class Predictor:
             from .placement import place_in_box
 
             R_n, t_n = place_in_box(mesh, R_allo, bbox, intr, self.renderer)
-            note = "estimated: the mesh rendered in the predicted rotation, moved along the box ray until it fills the box"
+            note = "estimated: the mesh in the predicted rotation, moved along the box ray until its projection fills the box"
         else:
             ray = ray_direction(bbox_center(bbox), intr.K)
             R_n = allocentric_to_egocentric(R_allo, ray)
