@@ -359,7 +359,9 @@ def predict_cmd(
                                                 "Default: the alpha box of an RGBA image, else the whole image.")] = None,
     weights: WeightsOpt = None,
     top_k: Annotated[int, typer.Option("--top-k", help="Number of alternative viewpoints to report.")] = 3,
-    overlay_dir: Annotated[Optional[Path], typer.Option("--overlay-dir", help="Write <image>_overlay.png here for each image.")] = None,
+    overlay_dir: Annotated[Optional[Path], typer.Option("--overlay-dir", help="Write <image>_overlay.png here for each image "
+                                                        "(one image: the current folder by default).")] = None,
+    no_overlay: Annotated[bool, typer.Option("--no-overlay", help="One image: do not write the overlay.")] = False,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Write the result: JSON for one image, JSON Lines for a folder.")] = None,
     intrinsics: Annotated[Optional[str], typer.Option(help="Camera fx,fy,cx,cy in pixels (or a JSON file): then R_obj2cam is "
                                                       "egocentric and t_obj2cam is estimated.")] = None,
@@ -383,6 +385,8 @@ def predict_cmd(
     t_start = time.perf_counter()
     files, skipped = _list_images(images)
     single = images.is_file()
+    if single and overlay_dir is None and not no_overlay:
+        overlay_dir = Path(".")
     if top_k < 1:
         raise PfsError(f"--top-k {top_k}: must be at least 1")
     box_for = None
@@ -481,6 +485,8 @@ def predict_cmd(
     total = time.perf_counter() - t_start
     if single and failures:
         raise PfsError(failures[0][1])
+    if single and records and records[0].get("overlay"):
+        console.print(f"overlay: {records[0]['overlay']}")
     if not single:
         console.print(f"{len(records)} of {len(files)} images predicted in {total:.1f} s"
                       + (f", {len(skipped)} non-image files skipped" if skipped else ""))

@@ -24,6 +24,19 @@ def run(*args):
     return runner.invoke(app, [str(a) for a in args])
 
 
+@pytest.fixture(autouse=True)
+def in_tmp(tmp_path, monkeypatch):
+    """One-image runs write their overlay to the current folder by default: keep it out of the repo."""
+    monkeypatch.chdir(tmp_path)
+
+
+def test_one_image_writes_its_overlay_here_by_default(tmp_path, weights, horse_path):
+    res = run("predict", PHOTOS / "horse_00.jpg", horse_path, "--weights", weights["a"])
+    assert res.exit_code == 0, res.output
+    rec = json.loads(res.stdout)
+    assert rec["overlay"] == "horse_00_overlay.png" and Image.open(tmp_path / "horse_00_overlay.png").size == (640, 480)
+
+
 @pytest.fixture(scope="module")
 def weights(tmp_path_factory):
     from pfs_cli.model import ModelConfig
@@ -40,7 +53,7 @@ def weights(tmp_path_factory):
 
 def test_single_image_json_follows_the_schema(weights, horse_path):
     gt = json.loads((PHOTOS / "horse_00.json").read_text())
-    res = run("predict", PHOTOS / "horse_00.jpg", horse_path, "--weights", weights["a"], "--json",
+    res = run("predict", PHOTOS / "horse_00.jpg", horse_path, "--weights", weights["a"], "--json", "--no-overlay",
               "--bbox", ",".join(map(str, gt["bbox"])), "--top-k", 4)
     assert res.exit_code == 0, res.output
     rec = json.loads(res.stdout)
