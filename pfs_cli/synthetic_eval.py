@@ -1,0 +1,212 @@
+"""The fixed-seed synthetic test set (novel meshes, unseen backgrounds / textures) and its evaluation.
+
+Build (once): :func:`build_synthetic_testset` renders the meshes of the ``novel`` split
+(Sweet Home 3D Vehicles and Characters, 15% of the procedural and random_urdfs shapes) into
+their own cache with ``texture_split='test'`` (procedural texture families never used in
+training, the test share of the pybullet_data images), then composes a fixed set of query
+crops (realism 2, ``background_split='test'``, box jitter; no flip, no shape shift, no extra
+in-plane rotation) and stores them, so the set stays fixed even if the Dataset code changes::
+
+    <out>/cache/...            the test meshes' cache (views for the model; pfs_cli.data.cache)
+    <out>/testset.npz          images (N, H, W, 3) uint8, angles_deg (N, 3), item (N,), ids, categories
+    <out>/testset.json         how it was made (seed, meshes, counts)
+
+Evaluate: :func:`evaluate_synthetic` runs weights on it and writes ``report.json`` and
+``report.md``: Acc_pi/6 (% of samples with geodesic rotation error < 30 deg) and MedErr (deg)
+per category, their mean over categories, and over all samples.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+TESTSET_VERSION = 1
+
+
+class SyntheticTestsetError(ValueError):
+    """A synthetic test set that is missing or does not fit the weights; the message says the fix."""
+
+
+def build_synthetic_testset(manifests, out_dir: str | os.PathLike, queries_per_mesh: int = 4,
+                            samples_per_query: int = 1,
+                            image_size_px: int = 128, view_size_px: int = 64, seed: int = 1234,
+                            max_meshes: int | None = None, workers: int = 2, splits=("novel",),
+                            progress: bool | None = None) -> dict:
+    """Render and compose the fixed synthetic test set from the ``splits`` meshes of ``manifests``."""
+    from pfs_cli.model import ModelConfig
+
+    from .data.cache import CacheConfig, build_cache
+    from .data.corpora import Manifest, load_manifests, write_manifest
+    from .data.dataset import AugmentConfig, SampleDataset, cache_items
+
+    out = Path(out_dir)
+    entries = [e for e in load_manifests(manifests) if e.split in splits]
+    if not entries:
+        raise SyntheticTestsetError(f"no meshes in splits {list(splits)} of {list(map(str, manifests))}")
+    if max_meshes:
+        rng = np.random.default_rng(seed)  # a fixed, category-mixed subset
+        entries = [entries[i] for i in sorted(rng.permutation(len(entries))[:max_meshes])]
+    man = write_manifest(Manifest("synthetic-test", entries, seed=seed), out / "testset_manifest.json")
+    cc = CacheConfig(view_size_px=view_size_px, n_queries=queries_per_mesh, texture_split="test", seed=seed)
+    rep = build_cache([man], out / "cache", cc, workers=workers, splits=splits, progress=progress)
+    items = cache_items(out / "cache", [man], splits)
+    if not items:
+        raise SyntheticTestsetError(f"none of the {len(entries)} test meshes rendered: {rep.failed[:3]}")
+    mc = ModelConfig(encoder="none", image_size_px=image_size_px, view_size_px=view_size_px)
+    aug = AugmentConfig(realism=2.0, azimuth_shift_deg=0.0, flip_prob=0.0, inplane_rot_deg=0.0,
+                        background_split="test")
+    ds = SampleDataset(items, mc, aug, seed=seed, cache_config=cc)
+    images, angles, item_idx = [], [], []
+    for i in range(len(items)):
+        for j in range(queries_per_mesh):
+            for r in range(samples_per_query):
+                rng = np.random.default_rng([seed, i, j, r])
+                p = {"item": i, "query": j, "shift_steps": 0, "flip": False, "rot_deg": 0.0, "level": 2}
+                s = ds.compose(p, rng)
+                images.append((s["image"].transpose(1, 2, 0) * 255.0 + 0.5).astype(np.uint8))
+                angles.append(s["angles_deg"])
+                item_idx.append(i)
+    ids = np.array([it.id for it in items])
+    cats = np.array([it.category for it in items])
+    tmp = out / f".testset.npz.tmp{os.getpid()}"
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, images=np.stack(images), angles_deg=np.stack(angles).astype(np.float32),
+                            item=np.array(item_idx, np.int64), ids=ids, categories=cats)
+    os.replace(tmp, out / "testset.npz")
+    info = {"version": TESTSET_VERSION, "seed": seed, "n_samples": len(images), "n_meshes": len(items),
+            "image_size_px": image_size_px, "view_size_px": view_size_px, "queries_per_mesh": queries_per_mesh,
+            "categories": {c: int((cats[np.array(item_idx)] == c).sum()) for c in sorted(set(cats))},
+            "failed": rep.failed, "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    (out / "testset.json").write_text(json.dumps(info, indent=1))
+    return info
+
+
+def _load_testset(testset_dir: Path):
+    p = testset_dir / "testset.npz"
+    if not p.exists():
+        raise SyntheticTestsetError(f"{testset_dir}: no testset.npz; build it first (`pfs eval synthetic --build`)")
+    z = np.load(p)
+    return {k: z[k] for k in z.files}
+
+
+def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
+                       batch_size: int = 32, device: str = "cpu", bf16: bool = False, limit: int | None = None) -> dict:
+    """Run ``weights`` (a name, a path, or a PoseNet) on the test set; write report.json / report.md.
+
+    Returns the report dict: ``overall`` {acc_pi6, median_err_deg, n}, ``per_category``
+    {cat: {...}}, ``mean_over_categories`` {acc_pi6, median_err_deg}, weights id, test set info.
+    """
+    import torch
+
+    from pfs_cli.evaluate import acc_pi6, median_error
+    from pfs_cli.model import PoseNet, autocast_context, decode_viewpoints
+    from pfs_cli.pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
+
+    from .data.cache import load_cache_config
+    from .data.dataset import select_views
+
+    tdir = Path(testset_dir)
+    ts = _load_testset(tdir)
+    info = json.loads((tdir / "testset.json").read_text())
+    if isinstance(weights, PoseNet):
+        model, wid = weights, {"name": "in-memory model", "sha256": None}
+    else:
+        from pfs_cli.weights import load_weights
+
+        lw = load_weights(weights, device=device)
+        model, wid = lw.model, lw.id.as_dict()
+    model = model.to(device).eval()
+    mc = model.config
+    cc = load_cache_config(tdir / "cache")
+    if mc.encoder == "mv" and mc.view_size_px != cc.view_size_px:
+        raise SyntheticTestsetError(f"the weights want {mc.view_size_px} px views, the test set has {cc.view_size_px}: "
+                           f"rebuild it with view_size_px={mc.view_size_px}")
+    n = len(ts["images"]) if not limit else min(limit, len(ts["images"]))
+    grids: dict[int, np.ndarray] = {}
+    points: dict[int, np.ndarray] = {}
+
+    def shape_input(idx):
+        if mc.encoder == "none":
+            return None
+        out = []
+        for i in idx:
+            it = int(ts["item"][i])
+            path = tdir / "cache" / "samples" / f"{ts['ids'][it]}.npz"
+            if mc.encoder == "mv":
+                if it not in grids:
+                    with np.load(path) as z:
+                        grids[it] = z["views"]
+                v = select_views(grids[it], cc.view_az_step_deg, cc.view_elevations_deg, mc.view_azimuths_deg,
+                                 mc.view_elevations_deg)
+                out.append(np.repeat(v[:, None], 3, axis=1).astype(np.float32) / 255.0)
+            else:
+                if it not in points:
+                    with np.load(path) as z:
+                        pts = z["points"].astype(np.float32)
+                    sel = np.random.default_rng(it).choice(len(pts), mc.n_points, replace=len(pts) < mc.n_points)
+                    points[it] = np.ascontiguousarray(pts[sel].T)
+                out.append(points[it])
+        return torch.as_tensor(np.stack(out)).to(device)
+
+    errs = []
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        for s in range(0, n, batch_size):
+            idx = list(range(s, min(n, s + batch_size)))
+            imgs = torch.as_tensor(ts["images"][idx].transpose(0, 3, 1, 2).astype(np.float32) / 255.0).to(device)
+            if mc.image_size_px != imgs.shape[-1]:
+                imgs = torch.nn.functional.interpolate(imgs, size=(mc.image_size_px,) * 2, mode="bilinear",
+                                                       antialias=True, align_corners=False)
+            with autocast_context(device, bf16):
+                out = model(imgs, shape=shape_input(idx))
+            dec = decode_viewpoints(out, mc, top_k=1)
+            for pred, gt in zip(dec.angles_deg, ts["angles_deg"][idx]):
+                errs.append(geodesic_error_deg(viewpoint_to_rotation(Viewpoint(*pred)),
+                                               viewpoint_to_rotation(Viewpoint(*(float(x) for x in gt)))))
+    errs = np.asarray(errs)
+    cats = ts["categories"][ts["item"][:n]]
+    per = {}
+    for c in sorted(set(cats)):
+        e = errs[cats == c]
+        per[str(c)] = {"acc_pi6": acc_pi6(e), "median_err_deg": median_error(e), "n": int(len(e))}
+    report = {
+        "weights": wid,
+        "model_config": mc.to_dict(),
+        "testset": {"dir": str(tdir), **{k: info[k] for k in ("seed", "n_samples", "n_meshes", "created")}},
+        "overall": {"acc_pi6": acc_pi6(errs), "median_err_deg": median_error(errs), "n": int(len(errs))},
+        "per_category": per,
+        "mean_over_categories": {"acc_pi6": float(np.mean([v["acc_pi6"] for v in per.values()])),
+                                 "median_err_deg": float(np.mean([v["median_err_deg"] for v in per.values()]))},
+        "seconds": time.perf_counter() - t0,
+    }
+    if out_dir is not None:
+        write_report(report, out_dir)
+    return report
+
+
+def write_report(report: dict, out_dir: str | os.PathLike) -> tuple[Path, Path]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    lines = [
+        "# Synthetic novel-object test set",
+        "",
+        f"Weights: `{report['weights']['name']}` (sha256 {str(report['weights']['sha256'])[:12]}), "
+        f"encoder {report['model_config']['encoder']}. Test set: {report['testset']['n_samples']} samples of "
+        f"{report['testset']['n_meshes']} held-out meshes (seed {report['testset']['seed']}).",
+        "",
+        "| category | n | Acc_pi/6 (%) | MedErr (deg) |",
+        "|---|---|---|---|",
+    ]
+    for c, v in report["per_category"].items():
+        lines.append(f"| {c} | {v['n']} | {v['acc_pi6']:.1f} | {v['median_err_deg']:.1f} |")
+    m, o = report["mean_over_categories"], report["overall"]
+    lines.append(f"| **mean over categories** | | **{m['acc_pi6']:.1f}** | **{m['median_err_deg']:.1f}** |")
+    lines.append(f"| all samples | {o['n']} | {o['acc_pi6']:.1f} | {o['median_err_deg']:.1f} |")
+    (out / "report.md").write_text("\n".join(lines) + "\n")
+    return out / "report.json", out / "report.md"

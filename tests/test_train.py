@@ -1,0 +1,170 @@
+"""Training loop: a loss that falls, exact resume, 2-process DDP (gloo), config files, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from pfs_cli.data.cache import CacheConfig, build_cache
+from pfs_cli.data.corpora import Manifest, MeshEntry, write_manifest
+from pfs_cli.train import TrainConfig, TrainError, train
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_CACHE = CacheConfig(view_size_px=32, view_az_step_deg=15.0, n_queries=4, query_render_px=80, n_points=256)
+TINY_MODEL = {"view_feature_dim": 16, "img_feature_dim": 64, "fusion_dims": [64, 32, 32], "n_points": 128}
+
+
+@pytest.fixture(scope="module")
+def tiny_cache(tmp_path_factory):
+    from pfs_cli.data.procedural import write_shape
+
+    d = tmp_path_factory.mktemp("tc")
+    entries = [MeshEntry(f"procedural-{s}", "procedural", f"seed {s}", str(write_shape(s, d / "shapes")), "z", "CC0",
+                         "procedural", "val" if s == 4 else "train") for s in range(5)]
+    man = write_manifest(Manifest("t", entries), d / "manifest.json")
+    rep = build_cache([man], d / "cache", TINY_CACHE, workers=0, progress=False)
+    assert rep.done == 5, rep.failed
+    return d, man
+
+
+def _cfg(tiny_cache, run, **kw) -> TrainConfig:
+    d, man = tiny_cache
+    base = dict(cache_dir=str(d / "cache"), manifests=[str(man)], run_dir=str(run), encoder="mv", resnet_width=8,
+                image_size_px=64, model_overrides=TINY_MODEL, steps=8, batch_size=8, lr=1e-3, num_workers=0,
+                threads=1, val_every=0, val_samples=16, log_every=2, realism_schedule=[[0.0, 0.0]], live=False,
+                export=False, lr_drop_fraction=1.0)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_smoke_training_lowers_the_loss_and_exports(tiny_cache, tmp_path):
+    # a fixed small training set (one batch seen again and again): the loss must fall clearly
+    cfg = _cfg(tiny_cache, tmp_path / "run", steps=40, export=True, augment={"azimuth_shift_deg": 0, "flip_prob": 0,
+                                                                             "inplane_rot_deg": 0})
+    cfg.realism_schedule = [[0.0, 0.0]]
+    s = train(cfg)
+    first, last = np.mean(s["losses"][:4]), np.mean(s["losses"][-4:])
+    assert last < 0.8 * first, (first, last)
+    run = Path(cfg.run_dir)
+    assert (run / "config.json").exists() and (run / "checkpoint.pt").exists() and (run / "metrics.json").exists()
+    log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    assert log[0]["step"] == 2 and any("val" in r for r in log)
+    from pfs_cli.weights import load_weights
+
+    lw = load_weights(s["weights"].replace(".json", ".pt"))
+    assert lw.manifest["provenance"]["steps"] == 40 and lw.config.encoder == "mv"
+
+
+@pytest.mark.parametrize("encoder", ["pc", "none"])
+def test_other_encoders_run(tiny_cache, tmp_path, encoder):
+    s = train(_cfg(tiny_cache, tmp_path / encoder, encoder=encoder, steps=3, bf16=False))
+    assert s["step"] == 3 and np.isfinite(s["losses"]).all()
+
+
+def test_resume_continues_from_the_same_step_and_optimizer_state(tiny_cache, tmp_path):
+    full = train(_cfg(tiny_cache, tmp_path / "full", steps=6, bf16=False))
+    part = train(_cfg(tiny_cache, tmp_path / "part", steps=6, bf16=False, stop_at_step=3))
+    assert part["step"] == 3 and part["stopped_early"]
+    ck = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=True)
+    assert ck["step"] == 3 and all(int(st["step"]) == 3 for st in ck["optimizer"]["state"].values())
+    with pytest.raises(TrainError, match="resume"):
+        train(_cfg(tiny_cache, tmp_path / "part", steps=6, bf16=False))  # refuses to overwrite a run
+    rest = train(_cfg(tiny_cache, tmp_path / "part", steps=6, bf16=False), resume=True)
+    assert rest["step"] == 6 and len(rest["losses"]) == 3
+    np.testing.assert_allclose(part["losses"] + rest["losses"], full["losses"], rtol=1e-4)
+    a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "part" / "checkpoint.pt", weights_only=True)["model"]
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_process_ddp_matches_one_process(tiny_cache, tmp_path):
+    fixed = {"azimuth_shift_deg": 0, "flip_prob": 0, "inplane_rot_deg": 0}
+    kw = dict(steps=16, batch_size=16, bf16=False, log_every=4, augment=fixed)
+    cfg = _cfg(tiny_cache, tmp_path / "ddp", **kw)
+    one = train(_cfg(tiny_cache, tmp_path / "one", **kw))
+    cfg_path = tmp_path / "ddp.json"
+    cfg_path.write_text(json.dumps(cfg.to_dict()))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port",
+                          str(_free_port()), "-m", "pfs_cli.train", "--config", str(cfg_path)],
+                         capture_output=True, text=True, timeout=240, env=env, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    log = [json.loads(x) for x in (tmp_path / "ddp" / "log.jsonl").read_text().splitlines() if '"loss"' in x]
+    ddp = np.array([r["loss"] for r in log])
+    one_w = np.array([np.mean(one["losses"][i:i + 4]) for i in range(0, 16, 4)])
+    assert json.loads((tmp_path / "ddp" / "config.json").read_text())["world_size"] == 2
+    print("loss per 4 steps, 2 processes:", ddp.round(3), "1 process:", one_w.round(3))
+    # same samples per step, same initialisation: the same curve up to BatchNorm's per-process statistics
+    assert abs(ddp[0] - one_w[0]) < 0.03 * one_w[0]
+    assert ddp[-1] < 0.9 * ddp[0] and one_w[-1] < 0.9 * one_w[0]  # both fall
+    assert np.abs(ddp - one_w).mean() < 0.06 * one_w.mean()
+
+
+def test_config_files_and_overrides(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text('[train]\nencoder = "pc"\nsteps = 12\nrealism_schedule = [[0.0, 1.0]]\n')
+    cfg = TrainConfig.load(p, ["batch_size=4", "lr=0.001", "run_dir=/tmp/x"])
+    assert (cfg.encoder, cfg.steps, cfg.batch_size, cfg.lr, cfg.run_dir) == ("pc", 12, 4, 0.001, "/tmp/x")
+    assert cfg.realism_at(5) == 1.0
+    j = tmp_path / "c.json"
+    j.write_text(json.dumps({"steps": 100, "lr_drop_fraction": 0.5}))
+    c2 = TrainConfig.load(j)
+    assert c2.lr_at(49) == pytest.approx(1e-4) and c2.lr_at(50) == pytest.approx(1e-5)
+    with pytest.raises(TrainError, match="unknown"):
+        TrainConfig.load(j, ["nosuch=1"])
+    with pytest.raises(TrainError, match="no such config"):
+        TrainConfig.load(tmp_path / "missing.json")
+
+
+def test_bad_cache_is_one_clear_error(tmp_path):
+    from pfs_cli.data.cache import CacheError
+
+    with pytest.raises(CacheError, match="build the cache"):
+        train(TrainConfig(cache_dir=str(tmp_path / "nothing"), manifests=["x.json"], run_dir=str(tmp_path / "r")))
+
+
+def test_synthetic_testset_and_report(tmp_path):
+    from pfs_cli.data.procedural import write_shape
+    from pfs_cli.model import ModelConfig, PoseNet
+    from pfs_cli.synthetic_eval import build_synthetic_testset, evaluate_synthetic
+
+    entries = [MeshEntry(f"procedural-{s}", "procedural", f"seed {s}", str(write_shape(s, tmp_path / "shapes")), "z",
+                         "CC0", cat, "novel") for s, cat in ((10, "a"), (11, "b"), (12, "train-only"))]
+    entries[2].split = "train"
+    man = write_manifest(Manifest("t", entries), tmp_path / "m.json")
+    info = build_synthetic_testset([man], tmp_path / "ts", queries_per_mesh=3, image_size_px=64, view_size_px=32,
+                                   workers=0, progress=False)
+    assert info["n_meshes"] == 2 and info["n_samples"] == 6 and info["categories"] == {"a": 3, "b": 3}
+    again = np.load(tmp_path / "ts" / "testset.npz")["images"]
+    torch.manual_seed(0)
+    for enc in ("mv", "pc", "none"):
+        model = PoseNet(ModelConfig(encoder=enc, resnet_width=8, image_size_px=64, view_size_px=32, **TINY_MODEL))
+        rep = evaluate_synthetic(model, tmp_path / "ts", out_dir=tmp_path / f"rep-{enc}")
+        assert rep["overall"]["n"] == 6 and set(rep["per_category"]) == {"a", "b"}
+        assert 0 <= rep["mean_over_categories"]["acc_pi6"] <= 100
+        assert (tmp_path / f"rep-{enc}" / "report.md").read_text().count("|") > 10
+    assert again.shape == (6, 64, 64, 3)
+
+
+@pytest.mark.slow
+def test_training_with_full_augmentation_lowers_the_loss(tiny_cache, tmp_path):
+    """Realism 2, shape shift, flip, in-plane rotation, jitter: the loss still falls (about 1 min)."""
+    s = train(_cfg(tiny_cache, tmp_path / "full", steps=150, log_every=10, realism_schedule=[[0.0, 2.0]]))
+    first, last = np.mean(s["losses"][:15]), np.mean(s["losses"][-15:])
+    assert last < 0.9 * first, (first, last)
