@@ -582,17 +582,131 @@ def _num(v):
     return "n/a" if v is None else f"{v:.1f}"
 
 
-def _not_built(what: str, issue: str):
-    from .errors import PfsError
-
-    raise PfsError(f"`pfs {what}` is not built yet ({issue}); nothing was done")
-
-
-@app.command("train")
+@app.command("train", context_settings={"allow_extra_args": True, "ignore_unknown_options": False})
 @boundary
-def train_cmd():
-    """Train a model on meshes (not built yet)."""
-    _not_built("train", "the training issue")
+def train_cmd(
+    ctx: typer.Context,
+    config: Annotated[Optional[Path], typer.Option("--config", "-c", help="Training config (JSON or TOML; docs/TRAINING.md).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in the config's run_dir from its checkpoint.")] = False,
+    encoder: Annotated[Optional[str], typer.Option(help="Override: mv, pc or none.")] = None,
+    steps: Annotated[Optional[int], typer.Option(help="Override: optimisation steps.")] = None,
+    run_dir: Annotated[Optional[str], typer.Option("--run-dir", help="Override: run folder (outside the repository).")] = None,
+    cache_dir: Annotated[Optional[str], typer.Option("--cache-dir", help="Override: sample cache folder.")] = None,
+    manifest: Annotated[Optional[list[str]], typer.Option("--manifest", help="Override: corpus manifest (repeatable).")] = None,
+    fp32: Annotated[bool, typer.Option("--fp32", help="Train in fp32 instead of bf16 autocast.")] = False,
+):
+    """Train a model on mesh corpora (see docs/TRAINING.md). Extra KEY=VALUE arguments override config fields.
+
+    Multi-process: torchrun --nproc_per_node N -m pfs_cli.train --config cfg.json
+    """
+    from .train import TrainConfig, train
+
+    overrides = list(ctx.args)
+    for key, val in (("encoder", encoder), ("steps", steps), ("run_dir", run_dir), ("cache_dir", cache_dir)):
+        if val is not None:
+            overrides.append(f"{key}={val}")
+    if manifest:
+        overrides.append("manifests=" + json.dumps(list(manifest)))
+    if fp32:
+        overrides.append("bf16=false")
+    cfg = TrainConfig.load(config, overrides)
+    summary = train(cfg, resume=resume)
+    _console().print(f"step {summary['step']}, loss {summary['final_loss']}, val {summary.get('val')}, "
+                     f"weights {summary.get('weights')}")
+
+
+data_app = typer.Typer(no_args_is_help=True, help="Training data: corpus manifests, the sample cache, test sets.")
+app.add_typer(data_app, name="data")
+
+
+@data_app.command("build-corpora")
+@boundary
+def data_build_corpora_cmd(
+    out: Annotated[Path, typer.Option("--out", "-o", help="Folder for the manifests and extracted meshes.")],
+    corpora: Annotated[str, typer.Option(help="Comma-separated: sh3d, pybullet, procedural.")] = "sh3d,pybullet,procedural",
+    folder: Annotated[Optional[list[Path]], typer.Option("--folder", help="Also a folder of your own meshes (repeatable).")] = None,
+    folder_up: Annotated[str, typer.Option("--folder-up", help="Up axis of the meshes in --folder.")] = "y",
+    n_procedural: Annotated[int, typer.Option(help="Number of procedural shapes.")] = 500,
+    seed: Annotated[int, typer.Option(help="Seed of the splits and procedural shapes.")] = 0,
+):
+    """Write one manifest per corpus (mesh id, source, licence, category, split), with seeded splits."""
+    from .data.corpora import build_corpora
+
+    names = tuple(c for c in corpora.split(",") if c)
+    paths = build_corpora(out, corpora=names, seed=seed, n_procedural=n_procedural, folders=tuple(folder or ()),
+                          folder_up=folder_up)
+    for name, p in paths.items():
+        _console().print(f"{name}: {p}")
+
+
+@data_app.command("build-cache")
+@boundary
+def data_build_cache_cmd(
+    manifests: Annotated[list[Path], typer.Argument(help="Corpus manifests (JSON).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Cache folder (resumable: finished meshes are kept).")],
+    splits: Annotated[str, typer.Option(help="Manifest splits to render.")] = "train,val",
+    workers: Annotated[int, typer.Option(help="Render worker processes (spawn).")] = 2,
+    view_az_step: Annotated[float, typer.Option("--view-az-step", help="Azimuth step of the view grid, deg (divides 60).")] = 15.0,
+    view_size: Annotated[int, typer.Option("--view-size", help="Grid view side, px (the model's view size).")] = 64,
+    queries: Annotated[int, typer.Option(help="Query renders per mesh.")] = 16,
+    limit: Annotated[Optional[int], typer.Option(help="At most this many meshes.")] = None,
+    retry_failed: Annotated[bool, typer.Option("--retry-failed", help="Try the meshes that failed before again.")] = False,
+):
+    """Render the sample cache: per mesh a grid of grey views and many random query renders."""
+    from .data.cache import CacheConfig, build_cache
+
+    cfg = CacheConfig(view_size_px=view_size, view_az_step_deg=view_az_step, n_queries=queries)
+    rep = build_cache([str(m) for m in manifests], out, config=cfg, workers=workers, splits=tuple(splits.split(",")),
+                      limit=limit, retry_failed=retry_failed)
+    d = rep.to_dict()
+    _console().print(f"{d['done']} meshes rendered, {d['skipped_existing']} already there, {len(d['failed'])} failed "
+                     f"in {d['seconds']:.0f} s")
+    for f in d["failed"]:
+        print(f"failed: {f['id']}: {f['reason']}", file=sys.stderr)
+
+
+@data_app.command("build-testset")
+@boundary
+def data_build_testset_cmd(
+    manifests: Annotated[list[Path], typer.Argument(help="Corpus manifests (JSON).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Test set folder.")],
+    splits: Annotated[str, typer.Option(help="Manifest splits (default: the held-out novel meshes).")] = "novel",
+    queries_per_mesh: Annotated[int, typer.Option("--queries-per-mesh")] = 4,
+    max_meshes: Annotated[Optional[int], typer.Option("--max-meshes")] = None,
+    seed: Annotated[int, typer.Option()] = 1234,
+    workers: Annotated[int, typer.Option()] = 2,
+):
+    """Render the fixed-seed synthetic test set (backgrounds and textures not used in training)."""
+    from .synthetic_eval import build_synthetic_testset
+
+    info = build_synthetic_testset([str(m) for m in manifests], out, queries_per_mesh=queries_per_mesh, seed=seed,
+                                   max_meshes=max_meshes, workers=workers, splits=tuple(splits.split(",")))
+    _console().print(f"test set: {info.get('n_samples')} samples of {info.get('n_meshes')} meshes in {out}")
+
+
+@eval_app.command("synthetic")
+@boundary
+def eval_synthetic_cmd(
+    testset: Annotated[Path, typer.Argument(metavar="TESTSET_DIR", help="Made by `pfs data build-testset`.")],
+    weights: WeightsOpt = None,
+    random_shape: Annotated[bool, typer.Option("--random-shape", help="Give each sample another mesh's shape.")] = False,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Folder for report.json and report.md.")] = None,
+    limit: Annotated[Optional[int], typer.Option(help="Only the first N samples.")] = None,
+    bf16: Bf16Opt = False,
+    as_json: JsonOpt = False,
+):
+    """Acc_pi/6 and MedErr on a synthetic test set of held-out meshes, per category and mean."""
+    from .synthetic_eval import evaluate_synthetic
+    from .weights import DEFAULT_WEIGHTS_NAME
+
+    rep = evaluate_synthetic(weights or DEFAULT_WEIGHTS_NAME, testset, out_dir=out, bf16=bf16, limit=limit,
+                             random_shape=random_shape)
+    if as_json:
+        print(json.dumps(rep))
+    else:
+        o, m = rep["overall"], rep["mean_over_categories"]
+        _console().print(f"{o['n']} samples: Acc_pi/6 {o['acc_pi6']:.1f}%, MedErr {o['median_err_deg']:.1f} deg "
+                         f"(mean over categories {m['acc_pi6']:.1f}% / {m['median_err_deg']:.1f} deg)")
 
 
 # ------------------------------------------------------------------------------------------------

@@ -25,10 +25,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import PfsError
+
 TESTSET_VERSION = 1
 
 
-class SyntheticTestsetError(ValueError):
+class SyntheticTestsetError(PfsError):
     """A synthetic test set that is missing or does not fit the weights; the message says the fix."""
 
 
@@ -95,8 +97,12 @@ def _load_testset(testset_dir: Path):
 
 
 def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
-                       batch_size: int = 32, device: str = "cpu", bf16: bool = False, limit: int | None = None) -> dict:
+                       batch_size: int = 32, device: str = "cpu", bf16: bool = False, limit: int | None = None,
+                       random_shape: bool = False) -> dict:
     """Run ``weights`` (a name, a path, or a PoseNet) on the test set; write report.json / report.md.
+
+    ``random_shape``: give every sample the shape of ANOTHER test mesh (a fixed derangement of the
+    meshes, seed 0): the gap to the true-shape result is what the shape input adds.
 
     Returns the report dict: ``overall`` {acc_pi6, median_err_deg, n}, ``per_category``
     {cat: {...}}, ``mean_over_categories`` {acc_pi6, median_err_deg}, weights id, test set info.
@@ -129,13 +135,18 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     n = len(ts["images"]) if not limit else min(limit, len(ts["images"]))
     grids: dict[int, np.ndarray] = {}
     points: dict[int, np.ndarray] = {}
+    items = sorted({int(v) for v in ts["item"]})
+    shape_of = {it: it for it in items}
+    if random_shape and len(items) > 1:
+        shift = int(np.random.default_rng(0).integers(1, len(items)))
+        shape_of = {it: items[(k + shift) % len(items)] for k, it in enumerate(items)}
 
     def shape_input(idx):
         if mc.encoder == "none":
             return None
         out = []
         for i in idx:
-            it = int(ts["item"][i])
+            it = shape_of[int(ts["item"][i])]
             path = tdir / "cache" / "samples" / f"{ts['ids'][it]}.npz"
             if mc.encoder == "mv":
                 if it not in grids:
@@ -176,6 +187,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         per[str(c)] = {"acc_pi6": acc_pi6(e), "median_err_deg": median_error(e), "n": int(len(e))}
     report = {
         "weights": wid,
+        "random_shape": bool(random_shape),
         "model_config": mc.to_dict(),
         "testset": {"dir": str(tdir), **{k: info[k] for k in ("seed", "n_samples", "n_meshes", "created")}},
         "overall": {"acc_pi6": acc_pi6(errs), "median_err_deg": median_error(errs), "n": int(len(errs))},

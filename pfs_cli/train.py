@@ -33,8 +33,10 @@ from typing import Any
 
 import numpy as np
 
+from pfs_cli.errors import PfsError
 
-class TrainError(ValueError):
+
+class TrainError(PfsError):
     """A training setup that cannot run; the message names the field or file and the fix."""
 
 
@@ -73,6 +75,9 @@ class TrainConfig:
     weight_decay: float = 0.0
     # Huber (smooth L1) beta of the offset loss.
     huber_beta: float = 1.0
+    # Weight of the auxiliary nearest-view loss (fusion 'match' only): cross-entropy of the query-view
+    # similarities against the view whose camera is nearest the query's (0 = off, the paper).
+    aux_match_weight: float = 0.0
     # bf16 autocast (CPU: AMX/AVX-512 bf16; about 2x faster here). fp32 master weights either way.
     bf16: bool = True
     # channels_last memory format for the ResNets (faster on CPU).
@@ -420,6 +425,10 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
             with autocast_context(device, cfg.bf16):
                 out = net(images, shape=None if shape is None else shape.to(device))
             loss, parts = pose_loss(out, targets, cfg.huber_beta)
+            if cfg.aux_match_weight > 0 and "match_logits" in out:
+                near = nearest_view_index(batch["angles_deg"].numpy(), mcfg.view_azimuths_deg, mcfg.view_elevations_deg)
+                loss = loss + cfg.aux_match_weight * torch.nn.functional.cross_entropy(
+                    out["match_logits"].float(), torch.as_tensor(near, device=device))
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -472,6 +481,15 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
     if ddp:
         torch.distributed.barrier()
     return summary
+
+
+def nearest_view_index(angles_deg: np.ndarray, view_azimuths_deg, view_elevations_deg) -> np.ndarray:
+    """[B, 3] query viewpoints -> [B] index of the view whose camera direction is nearest (int64)."""
+    from pfs_cli.pose import camera_direction
+
+    views = np.stack([camera_direction(a, e) for a, e in zip(view_azimuths_deg, view_elevations_deg)])
+    q = np.stack([camera_direction(float(a), float(e)) for a, e, _ in np.asarray(angles_deg)])
+    return np.argmax(q @ views.T, axis=1).astype(np.int64)
 
 
 def train_ds_per_rank(cfg: TrainConfig, world: int) -> int:

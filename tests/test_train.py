@@ -168,3 +168,26 @@ def test_training_with_full_augmentation_lowers_the_loss(tiny_cache, tmp_path):
     s = train(_cfg(tiny_cache, tmp_path / "full", steps=150, log_every=10, realism_schedule=[[0.0, 2.0]]))
     first, last = np.mean(s["losses"][:15]), np.mean(s["losses"][-15:])
     assert last < 0.9 * first, (first, last)
+
+
+def test_nearest_view_index_picks_the_closest_camera():
+    from pfs_cli.model import PAPER_VIEW_AZIMUTHS_DEG as AZ, PAPER_VIEW_ELEVATIONS_DEG as EL
+    from pfs_cli.train import nearest_view_index
+
+    angles = np.array([[0, 0, 0], [55, 5, 10], [185, 28, -5], [340, 40, 0], [299, -10, 90]], np.float32)
+    assert nearest_view_index(angles, AZ, EL).tolist() == [0, 1, 9, 6, 5]
+
+
+def test_match_fusion_with_the_auxiliary_view_loss_trains(tiny_cache, tmp_path):
+    """fusion 'match' exposes the query-view similarities; the nearest-view loss is added and falls."""
+    cfg = _cfg(tiny_cache, tmp_path / "run", fusion="match", aux_match_weight=1.0, steps=30,
+               augment={"azimuth_shift_deg": 0, "flip_prob": 0, "inplane_rot_deg": 0})
+    s = train(cfg)
+    assert np.isfinite(s["losses"]).all() and np.mean(s["losses"][-4:]) < 0.85 * np.mean(s["losses"][:4])
+    from pfs_cli.model import ModelConfig, PoseNet
+
+    for fusion, has in (("match", True), ("concat", False)):
+        m = PoseNet(ModelConfig(resnet_width=8, image_size_px=64, view_size_px=32, fusion=fusion, **TINY_MODEL)).eval()
+        with torch.no_grad():
+            out = m(torch.rand(2, 3, 64, 64), shape=torch.rand(2, 12, 3, 32, 32))
+        assert ("match_logits" in out) == has and (not has or out["match_logits"].shape == (2, 12))

@@ -39,13 +39,15 @@ from pathlib import Path
 
 import numpy as np
 
+from pfs_cli.errors import PfsError
+
 CACHE_VERSION = 1
 # Test hook: "<mesh id>" makes that mesh raise after its views are rendered; "crash:<mesh id>" kills the
 # worker process there (as a segfaulting GL driver would).
 FAULT_ENV = "PFS_CACHE_FAULT"
 
 
-class CacheError(RuntimeError):
+class CacheError(PfsError):
     """A cache folder that cannot be used (other config, unreadable); the message says the fix."""
 
 

@@ -38,6 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pfs_cli.errors import PfsError
+
 MANIFEST_VERSION = 1
 DEFAULT_SH3D_DIR = "/usr/share/sweethome3d/furniture"
 NOVEL_CATEGORIES = ("Vehicles", "Characters")
@@ -66,7 +68,7 @@ PYBULLET_OTHERS = {
 }
 
 
-class CorpusError(ValueError):
+class CorpusError(PfsError):
     """A corpus that cannot be read or is empty; the message names the folder and the fix."""
 
 

@@ -260,13 +260,16 @@ class PoseNet(nn.Module):
             shape_feature = self._broadcast_shape_feature(shape_feature, image_feature.shape[0])
             parts.insert(0, shape_feature)  # shape FIRST, as in the original
             if self.config.fusion == "match":
-                parts.append(self._match_scores(images, shape_feature))
+                match_logits = self._match_scores(images, shape_feature)
+                parts.append(match_logits)
         x = self.compress(torch.cat([p.to(image_feature.dtype) for p in parts], dim=1))
         out: dict[str, Tensor] = {}
         for angle in ANGLE_NAMES:
             suffix = HEAD_SUFFIX[angle]
             out[f"{angle}_logits"] = getattr(self, f"fc_cls_{suffix}")(x)
             out[f"{angle}_offsets"] = getattr(self, f"fc_reg_{suffix}")(x)
+        if self.config.encoder != "none" and self.config.fusion == "match":
+            out["match_logits"] = match_logits  # [B, V]: for the auxiliary nearest-view loss in training
         return out
 
     def forward_full(self, images: Tensor, shape: Tensor | None) -> dict[str, Tensor]:
