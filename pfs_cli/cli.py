@@ -675,12 +675,15 @@ def data_build_testset_cmd(
     max_meshes: Annotated[Optional[int], typer.Option("--max-meshes")] = None,
     seed: Annotated[int, typer.Option()] = 1234,
     workers: Annotated[int, typer.Option()] = 2,
+    view_size: Annotated[int, typer.Option("--view-size", help="View side, px (the model's view size).")] = 64,
+    image_size: Annotated[int, typer.Option("--image-size", help="Query crop side, px (the model's image size).")] = 128,
 ):
     """Render the fixed-seed synthetic test set (backgrounds and textures not used in training)."""
     from .synthetic_eval import build_synthetic_testset
 
     info = build_synthetic_testset([str(m) for m in manifests], out, queries_per_mesh=queries_per_mesh, seed=seed,
-                                   max_meshes=max_meshes, workers=workers, splits=tuple(splits.split(",")))
+                                   max_meshes=max_meshes, workers=workers, splits=tuple(splits.split(",")),
+                                   view_size_px=view_size, image_size_px=image_size)
     _console().print(f"test set: {info.get('n_samples')} samples of {info.get('n_meshes')} meshes in {out}")
 
 

@@ -49,7 +49,9 @@ class Predictor:
 
         t0 = time.perf_counter()
         lw = load_weights(weights, device=device)
-        self.model, self.config, self.device = lw.model, lw.config, device
+        import torch
+
+        self.model, self.config, self.device = lw.model.to(memory_format=torch.channels_last), lw.config, device
         prov = lw.manifest.get("provenance", {}) or {}
         self.weights_id = {**lw.id.as_dict(), "kind": str(prov.get("kind", "unknown"))}
         self.trained = self.weights_id["kind"] not in ("random init", "smoke")
@@ -76,7 +78,7 @@ class Predictor:
         if cfg.encoder == "mv":
             vps = [Viewpoint(a, e, 0.0) for a, e in zip(cfg.view_azimuths_deg, cfg.view_elevations_deg)]
             views = self.renderer.render_view_list(mesh, vps, cfg.view_size_px, style="grey", tight=True)
-            x = torch.from_numpy(views).permute(0, 3, 1, 2).float().div_(255.0).unsqueeze(0)
+            x = torch.from_numpy(views).permute(0, 3, 1, 2).float().div_(255.0).contiguous().unsqueeze(0)
         elif cfg.encoder == "pc":
             x = torch.from_numpy(mesh.sample_points(cfg.n_points, seed=0).T.copy()).unsqueeze(0)
         if cfg.encoder != "none":
@@ -116,7 +118,9 @@ class Predictor:
 
         size = self.config.image_size_px
         arr = np.stack([np.asarray(resize_and_pad(im, box, size)) for im, box in zip(images, bboxes_xywh)])
-        return torch.from_numpy(arr).permute(0, 3, 1, 2).float().div_(255.0)
+        # NHWC bytes are already the channels_last layout: keep it (a plain permute is 3x slower in conv/BN)
+        x = torch.from_numpy(arr).permute(0, 3, 1, 2).float().div_(255.0)
+        return x.contiguous(memory_format=torch.channels_last)
 
     def _autocast(self):
         from .model import autocast_context

@@ -464,7 +464,8 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
                 break
     save_ckpt()
     finished = step >= cfg.steps
-    if rank == 0 and finished:
+    budget_spent = stopped_early and cfg.time_budget_minutes > 0 and not (cfg.stop_at_step and step >= cfg.stop_at_step)
+    if rank == 0 and (finished or budget_spent):
         validate()
     weights = None
     summary = {"step": step, "finished": finished, "stopped_early": stopped_early,
@@ -473,7 +474,7 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
                "samples_per_s_steady": _rate(step_times, cfg.batch_size, warmup=2),
                "samples_per_cpu_s_steady": _rate(cpu_times, cfg.batch_size, warmup=2), "val": val,
                "world_size": world, "run_dir": str(run)}
-    if rank == 0 and finished and cfg.export:
+    if rank == 0 and (finished or budget_spent) and cfg.export:  # a spent time budget exports too (resumable)
         weights = str(export_run_weights(model, cfg, summary))
     summary["weights"] = weights
     if rank == 0:

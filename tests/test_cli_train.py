@@ -1,0 +1,49 @@
+"""The training commands end to end on a tiny procedural corpus: data -> cache -> train -> eval."""
+
+import json
+import subprocess
+import sys
+
+PFS = [sys.executable, "-m", "pfs_cli"]
+
+
+def pfs(*args, ok=True):
+    res = subprocess.run([*PFS, *map(str, args)], capture_output=True, text=True, timeout=600)
+    if ok:
+        assert res.returncode == 0, res.stderr[-2000:]
+    return res
+
+
+def test_corpora_cache_train_and_synthetic_eval(tmp_path):
+    pfs("data", "build-corpora", "--out", tmp_path / "data", "--corpora", "procedural", "--n-procedural", 8)
+    man = tmp_path / "data" / "manifests" / "procedural.json"
+    entries = json.loads(man.read_text())["entries"]
+    assert len(entries) == 8 and {e["split"] for e in entries} <= {"train", "val", "novel"}
+    # every split gets meshes in the tiny corpus: force a train/val/novel mix
+    for i, e in enumerate(entries):
+        e["split"] = ["train", "train", "train", "train", "train", "val", "novel", "novel"][i]
+    man.write_text(json.dumps({**json.loads(man.read_text()), "entries": entries}))
+    pfs("data", "build-cache", man, "--out", tmp_path / "cache", "--workers", 0, "--view-size", 32, "--queries", 4,
+        "--splits", "train,val")
+    cfg = {"cache_dir": str(tmp_path / "cache"), "manifests": [str(man)], "run_dir": str(tmp_path / "run"),
+           "encoder": "mv", "fusion": "match", "aux_match_weight": 1.0, "resnet_width": 8, "image_size_px": 64,
+           "model_overrides": {"view_feature_dim": 16, "img_feature_dim": 64, "fusion_dims": [64, 32, 32]},
+           "steps": 6, "batch_size": 4, "num_workers": 0, "threads": 1, "val_every": 0, "val_samples": 8,
+           "log_every": 2, "live": False, "export_name": "tiny"}
+    (tmp_path / "cfg.json").write_text(json.dumps(cfg))
+    res = pfs("train", "--config", tmp_path / "cfg.json", "lr=0.001")
+    weights = tmp_path / "run" / "weights" / "tiny.pt"
+    assert weights.exists() and "step 6" in res.stderr
+    manifest = json.loads(weights.with_suffix(".json").read_text())
+    assert manifest["provenance"]["kind"] == "trained" and manifest["provenance"]["steps"] == 6
+    pfs("data", "build-testset", man, "--out", tmp_path / "test", "--queries-per-mesh", 2, "--workers", 0,
+        "--view-size", 32, "--image-size", 64)
+    true_shape = json.loads(pfs("eval", "synthetic", tmp_path / "test", "--weights", weights, "--json").stdout)
+    rand_shape = json.loads(pfs("eval", "synthetic", tmp_path / "test", "--weights", weights, "--json",
+                                "--random-shape").stdout)
+    assert true_shape["overall"]["n"] == 4 and rand_shape["random_shape"] is True
+    assert 0 <= true_shape["overall"]["acc_pi6"] <= 100
+    # a bad config is one clear line
+    (tmp_path / "bad.json").write_text(json.dumps({**cfg, "no_such_field": 1}))
+    bad = pfs("train", "--config", tmp_path / "bad.json", ok=False)
+    assert bad.returncode == 1 and "unknown training option" in bad.stderr and "Traceback" not in bad.stderr
