@@ -42,6 +42,15 @@ def median_of(cmd, n, env=None) -> dict:
     return {"median_s": round(statistics.median(times), 3), "runs_s": [round(t, 3) for t in times]}
 
 
+def median_inprocess(args, n) -> dict:
+    """Median seconds of a command run in a process whose imports are already done."""
+    times = []
+    for _ in range(n):
+        _, out = timed([PY, str(ROOT / "benchmarks" / "inprocess.py"), *args])
+        times.append(float(re.search(r"INPROCESS_SECONDS ([0-9.]+)", out).group(1)))
+    return {"median_s": round(statistics.median(times), 3), "runs_s": [round(t, 3) for t in times]}
+
+
 def python_startup(n) -> float:
     return median_of([PY, "-c", "pass"], n)["median_s"]
 
@@ -101,7 +110,9 @@ def main() -> None:
         out["help"] = median_of(PFS + ["--help"], n)
         mesh = tmp / "big.obj"
         out["big_mesh_faces"] = big_mesh(mesh)
-        out["render_views_100k_224"] = median_of(PFS + ["render-views", str(mesh), "--out", str(tmp / "views"), "--size", "224"], n)
+        rv = ["render-views", str(mesh), "--out", str(tmp / "views"), "--size", "224"]
+        out["render_views_100k_224"] = median_of(PFS + rv, n)
+        out["render_views_100k_224_inprocess"] = median_inprocess(rv, n)
         photo, horse = SAMPLES / "photos" / "horse_00.jpg", SAMPLES / "horse.obj"
         folder = tmp / "photos"
         folder.mkdir()
@@ -115,7 +126,9 @@ def main() -> None:
             r["gflops_per_image"] = round(forward_gflops(configs[name]), 3)
             r["cold_predict_with_overlay"] = median_of(
                 PFS + ["predict", str(photo), str(horse), "--weights", str(w), "--overlay-dir", str(tmp / "ov"), "--out", str(tmp / "p.json")], n)
-            r["embed_shape_100k"] = median_of(PFS + ["embed-shape", str(mesh), "--out", str(tmp / "e.npz"), "--weights", str(w)], n)
+            es = ["embed-shape", str(mesh), "--out", str(tmp / "e.npz"), "--weights", str(w)]
+            r["embed_shape_100k"] = median_of(PFS + es, n)
+            r["embed_shape_100k_inprocess"] = median_inprocess(es, n)
             emb = tmp / f"horse-{name}.npz"
             timed(PFS + ["embed-shape", str(horse), "--out", str(emb), "--weights", str(w)])
             for prec in ("--fp32", "--bf16"):

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_atomic
 from .errors import PfsError
 
 EMBEDDING_FORMAT = "pfs-embedding/1"
@@ -68,16 +69,9 @@ def save_embedding(emb: ShapeEmbedding, path: str | os.PathLike) -> Path:
     path = Path(path)
     if path.suffix != ".npz":
         raise EmbeddingError(f"{path}: embedding files end in .npz; choose an .npz output path")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.npz")
     feature = np.zeros(0, np.float32) if emb.feature is None else np.asarray(emb.feature, np.float32)
     meta = np.frombuffer(json.dumps(emb.meta).encode("utf-8"), dtype=np.uint8)
-    try:
-        np.savez(tmp, feature=feature, meta=meta)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    write_atomic(path, lambda f: np.savez(f, feature=feature, meta=meta), mode="wb")
     return path
 
 

@@ -105,13 +105,7 @@ def to_tensor_layout(img, mean=None, std=None) -> np.ndarray:
 
 def save_image_atomic(img, path: str | os.PathLike) -> None:
     """Write a PIL image through a temporary file and rename, so no half-written file is left."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
-    try:
-        fmt = {".jpg": "JPEG", ".jpeg": "JPEG"}.get(p.suffix.lower(), "PNG")
-        img.save(tmp, format=fmt)
-        os.replace(tmp, p)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    from .atomic import write_atomic
+
+    fmt = {".jpg": "JPEG", ".jpeg": "JPEG"}.get(Path(path).suffix.lower(), "PNG")
+    write_atomic(path, lambda f: img.save(f, format=fmt), mode="wb")

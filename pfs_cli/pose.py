@@ -154,6 +154,19 @@ def rotation_to_viewpoint(R_obj2cam: np.ndarray) -> Viewpoint:
     return Viewpoint(a, e, i)
 
 
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A rotation uniformly distributed on SO(3) (from a random unit quaternion w, x, y, z)."""
+    q = rng.normal(size=4)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
 def project_to_so3(R: np.ndarray) -> np.ndarray:
     """Nearest rotation matrix (SVD), for slightly non-orthonormal inputs."""
     U, _, Vt = np.linalg.svd(R)

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import write_text_atomic
+
 REPORT_JSON = "report.json"
 REPORT_MD = "report.md"
 ACCURACY_PNG = "accuracy_curve.png"
@@ -27,20 +29,6 @@ GT_COLOR = (230, 40, 200)  # overlay of the true pose
 
 
 # --- atomic files --------------------------------------------------------------------------------
-
-
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write text through a temporary file and rename, so no half-written file is left."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.replace(tmp, p)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def jsonable(x):

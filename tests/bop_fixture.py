@@ -27,8 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
+
 from pfs_cli.camera import Intrinsics, bbox_center, egocentric_to_allocentric, mask_to_bbox, ray_direction
-from pfs_cli.pose import Viewpoint, rotation_to_viewpoint
+from pfs_cli.pose import Viewpoint, random_rotation, rotation_to_viewpoint
 
 OBJ_ASYM = 1
 OBJ_SYM = 2
@@ -79,19 +80,6 @@ def symmetric_mesh():
 def _diameter(v: np.ndarray) -> float:
     d = np.linalg.norm(v[:, None, :] - v[None, :, :], axis=2)
     return float(d.max())
-
-
-def random_rotation(rng) -> np.ndarray:
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 @dataclass

@@ -123,7 +123,6 @@ def test_bad_input_is_one_line_and_nonzero_and_writes_nothing(tmp_path, case):
     assert not (tmp_path / "o.png").exists()
 
 
-def test_commands_not_built_yet_say_so():
-    for cmd in (["train"],):
-        res = run(*cmd)
-        assert res.exit_code == 1 and "not built yet" in res.output
+def test_train_without_a_cache_is_one_clear_line(tmp_path):
+    res = run("train", f"cache_dir={tmp_path / 'nothing'}", f"run_dir={tmp_path / 'run'}")
+    assert res.exit_code == 1 and "no cache.json" in res.output and "Traceback" not in res.output

@@ -19,21 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pfs_cli.pose import random_rotation
+
 PRIMITIVES = ("box", "cylinder", "cone", "capsule", "ellipsoid", "torus")
 SYMMETRIC_SHARE = 0.15
-
-
-def _random_rotation(rng) -> np.ndarray:
-    q = rng.normal(size=4)
-    q /= np.linalg.norm(q)
-    w, x, y, z = q
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def _primitive(rng, kind: str):
@@ -79,7 +68,7 @@ def make_shape(seed: int, min_parts: int = 2, max_parts: int = 6):
         kind = PRIMITIVES[int(rng.integers(len(PRIMITIVES)))]
         m = _primitive(rng, kind)
         T = np.eye(4)
-        T[:3, :3] = _random_rotation(rng) if rng.random() < 0.7 else np.eye(3)
+        T[:3, :3] = random_rotation(rng) if rng.random() < 0.7 else np.eye(3)
         if parts:
             # attach to a random earlier part: centre near a point on its surface
             host = parts[int(rng.integers(len(parts)))]
