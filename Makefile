@@ -19,9 +19,11 @@ $(VENV)/.installed: pyproject.toml
 
 demo: setup
 	$(PFS) render-views samples/horse.obj --out $(DEMO)/views
+	$(PFS) predict samples/photos/horse_00.jpg samples/horse.obj --bbox 206,157,153,203 \
+		--overlay-dir $(DEMO) --out $(DEMO)/horse_00_pose.json
 	$(PFS) overlay samples/photos/horse_00.jpg samples/horse.obj --pose samples/photos/horse_00.json \
 		--out $(DEMO)/horse_00_ground_truth.png --side-by-side
-	@echo "demo outputs in $(DEMO)/"
+	@echo "demo outputs in $(DEMO)/: views/, horse_00_pose.json, horse_00_overlay.png (predicted), horse_00_ground_truth.png"
 
 test: setup
 	$(PY) -m pytest -q

@@ -96,3 +96,21 @@ def test_color_style_keeps_the_texture(renderer, horse_path):
     px = res.color[res.mask].astype(float)
     brownish = (px[:, 0] > px[:, 2] + 20).mean()
     assert brownish > 0.5
+
+
+def test_osmesa_fallback_renders_the_same_views(tmp_path, renderer, horse_path):
+    """PFS_GL_PLATFORM=osmesa (the fallback without EGL) gives the same views as the default platform."""
+    import os
+    import subprocess
+    import sys
+
+    from PIL import Image
+
+    env = {**os.environ, "PFS_GL_PLATFORM": "osmesa"}
+    env.pop("PYOPENGL_PLATFORM", None)
+    res = subprocess.run([sys.executable, "-m", "pfs_cli", "render-views", str(horse_path), "--out", str(tmp_path),
+                          "--size", "192", "--azimuths", "0,90"], env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    views, _ = renderer.render_views(load_mesh(horse_path), 192, elevations_deg=[0.0], azimuths_deg=[0.0, 90.0])
+    for view, png in zip(views, sorted(tmp_path.glob("*.png"))):
+        assert iou(np.asarray(Image.open(png)).max(axis=2) > 0, view.max(axis=2) > 0) > 0.95

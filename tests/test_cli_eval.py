@@ -1,0 +1,48 @@
+"""`pfs eval bop` from the command line, on a tiny BOP dataset made here (random-init weights:
+the numbers mean nothing; the plumbing, the summary's keys, the report files and errors do)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from bop_fixture import make_tiny_bop
+
+PFS = [sys.executable, "-m", "pfs_cli"]
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    from pfs_cli.model import ModelConfig
+    from pfs_cli.weights import make_random_weights
+
+    d = tmp_path_factory.mktemp("w")
+    small = dict(resnet_width=8, image_size_px=64, view_size_px=32)
+    return (make_random_weights(d / "mv.pt", ModelConfig(**small), seed=1),
+            make_random_weights(d / "none.pt", ModelConfig(encoder="none", **small), seed=2))
+
+
+def test_eval_bop_prints_the_documented_summary_and_writes_the_report(tmp_path, weights):
+    bop = make_tiny_bop(tmp_path / "bop")
+    res = subprocess.run([*PFS, "eval", "bop", str(bop.root), "--weights", str(weights[0]), "--baseline-weights",
+                          str(weights[1]), "--random-shape", "--out", str(tmp_path / "rep"), "--json"],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr
+    s = json.loads(res.stdout)
+    for key in ("n_instances", "acc_pi6", "median_err_deg", "add_01d", "per_object"):
+        assert key in s
+    assert s["n_instances"] == sum(bop.n_visible.values())
+    for per in s["per_object"].values():
+        assert {"acc_pi6", "median_err_deg", "add_01d"} <= set(per)
+    assert set(s["baselines"]) >= {"baseline", "random_shape"} or len(s["baselines"]) == 2
+    for f in ("report.json", "report.md", "accuracy_curve.png", "per_object.png", "contact_sheet.png"):
+        assert (tmp_path / "rep" / f).is_file()
+
+
+def test_eval_bop_bad_folder_is_one_line(tmp_path, weights):
+    (tmp_path / "empty").mkdir()
+    res = subprocess.run([*PFS, "eval", "bop", str(tmp_path / "empty"), "--weights", str(weights[0])],
+                         capture_output=True, text=True, timeout=300)
+    lines = [ln for ln in res.stderr.splitlines() if not ln.startswith("warning:")]
+    assert res.returncode == 1 and len(lines) == 1 and lines[0].startswith("error: ") and "Traceback" not in res.stderr
