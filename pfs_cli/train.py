@@ -392,6 +392,7 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
     live = _Live(cfg, enabled=cfg.live and rank == 0 and sys.stdout.isatty())
     log_path = run / "log.jsonl"
     losses: list[float] = []
+    aux_losses: list[float] = []  # the nearest-view term alone (aux_match_weight > 0)
     step_times: list[float] = []
     cpu_times: list[float] = []  # process CPU seconds per step (robust to other load on a shared machine)
     last_ckpt = time.time()
@@ -427,8 +428,9 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
             loss, parts = pose_loss(out, targets, cfg.huber_beta)
             if cfg.aux_match_weight > 0 and "match_logits" in out:
                 near = nearest_view_index(batch["angles_deg"].numpy(), mcfg.view_azimuths_deg, mcfg.view_elevations_deg)
-                loss = loss + cfg.aux_match_weight * torch.nn.functional.cross_entropy(
-                    out["match_logits"].float(), torch.as_tensor(near, device=device))
+                aux = torch.nn.functional.cross_entropy(out["match_logits"].float(), torch.as_tensor(near, device=device))
+                aux_losses.append(float(aux.detach()))
+                loss = loss + cfg.aux_match_weight * aux
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -447,6 +449,8 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
                 rec = {"step": step, "loss": float(np.mean(win)), "lr": cfg.lr_at(step - 1),
                        "realism": cfg.realism_at(step - 1), "samples_per_s": _rate(step_times, cfg.batch_size),
                        "time": time.time() - t_start}
+                if aux_losses:
+                    rec["aux_match_loss"] = float(np.mean(aux_losses[-cfg.log_every:]))
                 _append_log(log_path, rec)
                 live.update(step, rec, val)
             if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps and rank == 0:

@@ -184,6 +184,9 @@ def test_match_fusion_with_the_auxiliary_view_loss_trains(tiny_cache, tmp_path):
                augment={"azimuth_shift_deg": 0, "flip_prob": 0, "inplane_rot_deg": 0})
     s = train(cfg)
     assert np.isfinite(s["losses"]).all() and np.mean(s["losses"][-4:]) < 0.85 * np.mean(s["losses"][:4])
+    log = [json.loads(x) for x in (Path(cfg.run_dir) / "log.jsonl").read_text().splitlines()]
+    aux = [r["aux_match_loss"] for r in log if "aux_match_loss" in r]
+    assert len(aux) >= 10 and aux[0] > 1.5  # about log(12) = 2.48 at the start
     from pfs_cli.model import ModelConfig, PoseNet
 
     for fusion, has in (("match", True), ("concat", False)):
