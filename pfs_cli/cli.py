@@ -25,6 +25,22 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     help="pfs - Pose from Shape: the 3D orientation of any object in a photo, from its mesh.",
 )
+def _version(value: bool):
+    if value:
+        from . import __version__
+        from .pose import CONVENTION_ID
+
+        print(f"pfs {__version__} (convention {CONVENTION_ID})")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main_options(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.")] = False,
+):
+    """pfs - Pose from Shape: the 3D orientation of any object in a photo, from its mesh."""
+
+
 eval_app = typer.Typer(no_args_is_help=True, help="Measure accuracy: on a BOP-format dataset or a synthetic set.")
 app.add_typer(eval_app, name="eval")
 

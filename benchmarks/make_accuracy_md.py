@@ -1,0 +1,120 @@
+"""Write benchmarks/accuracy.md from the outputs of benchmarks/run_accuracy.sh.
+
+    python benchmarks/make_accuracy_md.py OUT_DIR      # OUT_DIR as given to run_accuracy.sh
+
+Copies the small summaries into benchmarks/results/accuracy/ (never the photos or crops of the
+benchmark data) and writes the tables from them: nothing in accuracy.md is typed by hand.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+RES = ROOT / "benchmarks" / "results" / "accuracy"
+
+PAPER_LINEMOD_ADD = {"1": 7.5, "6": 15.4, "8": 18.6, "10": 100.0}  # ADD-0.1d without refinement (paper)
+NAMES = {"1": "ape", "6": "cat", "8": "driller", "10": "eggbox"}
+
+
+def f(v, nd=1):
+    return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{nd}f}"
+
+
+def main(out_dir: str) -> None:
+    src = Path(out_dir)
+    RES.mkdir(parents=True, exist_ok=True)
+    for name in ("synthetic-mv.json", "synthetic-mv-random-shape.json", "synthetic-mv-bf16.json",
+                 "synthetic-baseline.json", "lmo-dev.json", "lmo-dev-main-only.json", "lmo-time.txt",
+                 "lmo-time-main-only.txt"):
+        shutil.copy(src / name, RES / name)
+    for name in ("accuracy_curve.png", "per_object.png", "error_histogram.png", "report.md"):
+        if (src / "lmo-dev" / name).exists():
+            shutil.copy(src / "lmo-dev" / name, RES / f"lmo-dev-{name}")
+    for i in range(4):
+        shutil.copy(src / f"horse_{i:02d}.json", RES / f"horse_{i:02d}.json")
+
+    syn = {k: json.loads((RES / f"synthetic-{k}.json").read_text()) for k in ("mv", "mv-random-shape", "mv-bf16", "baseline")}
+    lmo = json.loads((RES / "lmo-dev.json").read_text())
+    lmo_main = json.loads((RES / "lmo-dev-main-only.json").read_text())
+    t_all = (RES / "lmo-time.txt").read_text().strip()
+    t_main = (RES / "lmo-time-main-only.txt").read_text().strip()
+    w = syn["mv"]["weights"]
+    cats = list(syn["mv"]["per_category"])
+
+    L = ["# Accuracy", "",
+         "Produced by `bash benchmarks/run_accuracy.sh WEIGHTS BASELINE TESTSET LMO OUT` and",
+         "`python benchmarks/make_accuracy_md.py OUT` (this file and `results/accuracy/` are written by",
+         "the second). Weights: `%s` (sha256 `%s`), trained by `pfs train --config benchmarks/train_configs/mv_match.json`;" % (w["name"], str(w["sha256"])[:16]),
+         "Baseline: `benchmarks/train_configs/baseline.json`. Budgets and what was tried: [trials.md](trials.md).", "",
+         "## Novel objects, synthetic (`pfs eval synthetic`)", "",
+         f"{syn['mv']['testset']['n_samples']} samples of {syn['mv']['testset']['n_meshes']} held-out meshes "
+         f"(seed {syn['mv']['testset']['seed']}; Sweet Home 3D Vehicles and Characters held out whole, held-out "
+         "pybullet and procedural shapes; textures and backgrounds not used in training). Acc_pi/6 (%) / MedErr (deg):", "",
+         "| method | " + " | ".join(cats) + " | mean over categories | all samples |",
+         "|---|" + "---|" * (len(cats) + 2)]
+    rows = [("Baseline (no shape)", "baseline"), ("Ours (MV)", "mv"), ("Ours (MV), random shape", "mv-random-shape"),
+            ("Ours (MV), bf16 autocast", "mv-bf16")]
+    for label, k in rows:
+        r = syn[k]
+        cells = [f"{f(r['per_category'][c]['acc_pi6'])} / {f(r['per_category'][c]['median_err_deg'])}" for c in cats]
+        m, o = r["mean_over_categories"], r["overall"]
+        L.append(f"| {label} | " + " | ".join(cells) + f" | {f(m['acc_pi6'])} / {f(m['median_err_deg'])} | "
+                 f"{f(o['acc_pi6'])} / {f(o['median_err_deg'])} |")
+    L += ["| Ours (PC) | not trained (see trials.md) | | | | | |", "",
+          "Targets of issue 6 for the default model: Ours (MV) >= 80% / <= 12 deg on novel objects, "
+          "+10 points over the Baseline and over the random shape.", "",
+          "## Real photos: lmo-dev (`pfs eval bop`)", "",
+          "```sh", "pfs eval bop ../shared/data/lmo-dev --objects 1,6,8,10 --min-visib 0.8 --box gt_visib \\",
+          "    --weights WEIGHTS --baseline-weights BASELINE --random-shape --out OUT", "```", "",
+          f"{lmo['n_instances']} instances (visib_fract >= 0.8, ground-truth visible boxes, as the paper). "
+          "Translation for ADD: estimated from the box, the intrinsics and the mesh (pfs predicts a rotation). "
+          "Eggbox (10) is symmetric: ADD-S and the symmetry-aware rotation error.", "",
+          "| object | n | Acc_pi/6 (%) | MedErr (deg) | ADD(-S)-0.1d (%) | paper ADD-0.1d, LINEMOD, no refinement |",
+          "|---|---|---|---|---|---|"]
+    for oid, r in lmo["per_object"].items():
+        L.append(f"| {oid} {NAMES.get(str(oid), '')} | {r.get('n_instances', r.get('n', ''))} | {f(r['acc_pi6'])} | "
+                 f"{f(r['median_err_deg'])} | {f(r['add_01d'])} | {PAPER_LINEMOD_ADD.get(str(oid), '')} |")
+    mo = lmo.get("mean_over_objects", {})
+    L.append(f"| **mean over objects** | | {f(mo.get('acc_pi6'))} | {f(mo.get('median_err_deg'))} | "
+             f"{f(mo.get('add_01d'))} | 25.5 (mean of 13 objects) |")
+    L.append(f"| all instances | {lmo['n_instances']} | {f(lmo['acc_pi6'])} | {f(lmo['median_err_deg'])} | "
+             f"{f(lmo['add_01d'])} | |")
+    L += ["", "Baselines in the same run (all instances):", "", "| method | Acc_pi/6 (%) | MedErr (deg) | ADD(-S)-0.1d (%) |",
+          "|---|---|---|---|", f"| Ours (MV) | {f(lmo['acc_pi6'])} | {f(lmo['median_err_deg'])} | {f(lmo['add_01d'])} |"]
+    for name, b in (lmo.get("baselines") or {}).items():
+        L.append(f"| {name} | {f(b.get('acc_pi6'))} | {f(b.get('median_err_deg'))} | {f(b.get('add_01d'))} |")
+    L += ["", "What differs from the paper's LINEMOD numbers: LM-O is the *occluded* scene (heavy clutter "
+          "and occlusion, objects of 40-120 px), not LINEMOD's own test images; the paper trained on "
+          "LINEMOD's real images (or ShapeNet renders), this model on synthetic renders of other objects "
+          "only (none of these four objects, no real photos); the paper's ADD uses its own translation, "
+          "this one is estimated from the box.", "",
+          f"Time of the whole lmo-dev run on this machine: {t_all} with both baselines and the report "
+          f"(the baselines run the predictor again), {t_main} for the model alone (target: under 2 minutes).", "",
+          "## The shipped samples", "",
+          "`pfs predict samples/photos/horse_NN.jpg samples/horse.obj --bbox <ground-truth box>` with the default "
+          "weights, rotation error against the ground truth in the photo's JSON:", "",
+          "| photo | predicted (az, el, ip) | ground truth | error (deg) |", "|---|---|---|---|"]
+    sys.path.insert(0, str(ROOT))
+    import numpy as np
+
+    from pfs_cli.pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
+
+    for i in range(4):
+        p = json.loads((RES / f"horse_{i:02d}.json").read_text())
+        g = json.loads((ROOT / "samples" / "photos" / f"horse_{i:02d}.json").read_text())
+        vp, vg = p["viewpoint"], g["viewpoint"]
+        err = geodesic_error_deg(viewpoint_to_rotation(Viewpoint.from_dict(vp)), viewpoint_to_rotation(Viewpoint.from_dict(vg)))
+        L.append(f"| horse_{i:02d} | {vp['azimuth']:.0f}, {vp['elevation']:.0f}, {vp['inplane']:.0f} | "
+                 f"{vg['azimuth']:.0f}, {vg['elevation']:.0f}, {vg['inplane']:.0f} | {err:.1f} |")
+    del np
+    (ROOT / "benchmarks" / "accuracy.md").write_text("\n".join(L) + "\n")
+    print("wrote benchmarks/accuracy.md")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
