@@ -94,7 +94,8 @@ def main(out_dir: str) -> None:
           "only (none of these four objects, no real photos); the paper's ADD uses its own translation, "
           "this one is estimated from the box.", "",
           f"Time of the whole lmo-dev run on this machine: {t_all} with both baselines and the report "
-          f"(the baselines run the predictor again), {t_main} for the model alone (target: under 2 minutes).", "",
+          f"(the baselines run the predictor again), {t_main} for the model alone (target: under 2 minutes); "
+          f"that run alone gave the same Acc_pi/6 {f(lmo_main['acc_pi6'])}% and ADD(-S)-0.1d {f(lmo_main['add_01d'])}%.", "",
           "## The shipped samples", "",
           "`pfs predict samples/photos/horse_NN.jpg samples/horse.obj --bbox <ground-truth box>` with the default "
           "weights, rotation error against the ground truth in the photo's JSON:", "",

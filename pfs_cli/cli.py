@@ -388,7 +388,7 @@ def predict_cmd(
     from .camera import validate_bbox
     from .embedding import is_embedding_path, load_embedding
     from .errors import PfsError
-    from .images import alpha_bbox, load_image, save_image_atomic
+    from .images import alpha_bbox, load_image
     from .mesh import load_mesh
     from .predict import pose_record, read_boxes_file
 

@@ -84,7 +84,7 @@ def make_horse(rng: np.random.Generator):
         m.apply_transform(T)
         return m
 
-    X, Y, Z = [1, 0, 0], [0, 1, 0], [0, 0, 1]
+    X = [1, 0, 0]
     parts = []
     body = icosphere(subdivisions=2, radius=1.0)
     body.apply_scale([0.42, 0.45, 0.85])
