@@ -57,7 +57,7 @@ def fake_images(config: ModelConfig, batch: int, generator=None):
 
 
 def check_output_shapes(out: dict, batch: int) -> None:
-    assert set(out) == {f"{a}_{k}" for a in ANGLE_NAMES for k in ("logits", "offsets")}
+    assert set(out) - {"match_logits"} == {f"{a}_{k}" for a in ANGLE_NAMES for k in ("logits", "offsets")}
     for a in ANGLE_NAMES:
         assert out[f"{a}_logits"].shape == (batch, N_BINS[a])
         assert out[f"{a}_offsets"].shape == (batch, N_BINS[a])
