@@ -668,6 +668,8 @@ def data_build_cache_cmd(
                      f"in {d['seconds']:.0f} s")
     for f in d["failed"]:
         print(f"failed: {f['id']}: {f['reason']}", file=sys.stderr)
+    if d["failed"]:
+        raise typer.Exit(1)  # the others are in the cache; --retry-failed tries these again
 
 
 @data_app.command("build-testset")

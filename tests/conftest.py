@@ -16,6 +16,17 @@ def horse_path() -> Path:
     return SAMPLES / "horse.obj"
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One intra-op torch thread for a test module: faster and steadier than two on a shared 2-core machine."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="session")
 def renderer():
     from pfs_cli.render import Renderer

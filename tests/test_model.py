@@ -27,13 +27,7 @@ from pfs_cli.pose import ANGLE_NAMES, Viewpoint, angle_to_bin, camera_direction,
 N_BINS = {name: n_bins(name) for name in ANGLE_NAMES}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    """One intra-op thread: faster and steadier than two on a shared 2-core machine."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def tiny_config(**overrides) -> ModelConfig:

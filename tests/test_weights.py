@@ -21,12 +21,7 @@ TINY = dict(resnet_width=8, image_size_px=32, view_size_px=32, view_feature_dim=
             fusion_dims=(48, 32, 24), n_points=64)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_torch_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture
