@@ -56,14 +56,20 @@ def bench_cache(args) -> dict:
     return res
 
 
-def bench_speed(args) -> dict:
+def _bench_cache(args):
+    """Set the torch threads of a benchmark; return (cache folder, its manifests)."""
     import torch
-
-    from pfs_cli.train import TrainConfig, train
 
     torch.set_num_threads(args.threads)
     cache = Path(args.cache)
-    man = [str(p) for p in sorted(cache.glob("*manifest*.json"))]
+    return cache, [str(p) for p in sorted(cache.glob("*manifest*.json"))]
+
+
+def bench_speed(args) -> dict:
+
+    from pfs_cli.train import TrainConfig, train
+
+    cache, man = _bench_cache(args)
     rates: dict[str, list[float]] = {}
     loads: dict[str, list[float]] = {}
     cpu_rates: dict[str, list[float]] = {}
@@ -94,13 +100,10 @@ def bench_speed(args) -> dict:
 def bench_bf16_quality(args) -> dict:
     """Same seed, data and steps in bf16 and fp32: do the loss curves agree?"""
     import numpy as np
-    import torch
 
     from pfs_cli.train import TrainConfig, train
 
-    torch.set_num_threads(args.threads)
-    cache = Path(args.cache)
-    man = [str(p) for p in sorted(cache.glob("*manifest*.json"))]
+    cache, man = _bench_cache(args)
     curves = {}
     for bf16 in (True, False):
         run_dir = Path(f"/tmp/pfs-bench-bf16q-{bf16}")
