@@ -78,6 +78,22 @@ class TrainConfig:
     # Weight of the auxiliary nearest-view loss (fusion 'match' only): cross-entropy of the query-view
     # similarities against the view whose camera is nearest the query's (0 = off, the paper).
     aux_match_weight: float = 0.0
+    # 'pose' (the model's pose loss, plus the auxiliary term) or 'match': pre-train only the view
+    # encoder as a query-to-view matcher (fusion 'match'), the loss being the nearest-view term alone.
+    stage: str = "pose"
+    # Soft nearest-view targets: weight exp(-(angle to the view / sigma)^2 / 2) over the views
+    # (0 = one-hot on the nearest view).
+    match_sigma_deg: float = 0.0
+    # Samples per group sharing mesh, shape shift and flip, whose views are encoded once (divides
+    # batch_size; 1 = independent samples).
+    group_size: int = 1
+    # Start from the tensors of another run's checkpoint.pt or a weights .pt whose names and shapes
+    # match (e.g. a 'match' stage); "" = random initialisation.
+    init_from: str = ""
+    # Copy the view encoder's ResNet (except its fc) into the image encoder after init_from.
+    init_image_encoder_from_views: bool = False
+    # Parameter-name prefixes kept fixed (their BatchNorm statistics too), e.g. ["shape_encoder."].
+    freeze: list = field(default_factory=list)
     # bf16 autocast (CPU: AMX/AVX-512 bf16; about 2x faster here). fp32 master weights either way.
     bf16: bool = True
     # channels_last memory format for the ResNets (faster on CPU).
@@ -250,7 +266,7 @@ def make_datasets(cfg: TrainConfig, model_config):
     if not train_items:
         raise TrainError(f"{cfg.cache_dir}: no cached meshes in splits {cfg.train_splits}; build the cache first")
     train_ds = SampleDataset(train_items, model_config, aug, seed=cfg.seed, length=cfg.steps * cfg.batch_size,
-                             cache_config=cc)
+                             cache_config=cc, group_size=cfg.group_size)
     val_ds = None
     if cfg.val_splits and cfg.val_samples > 0:
         val_items = cache_items(cfg.cache_dir, cfg.manifests, tuple(cfg.val_splits))
@@ -277,17 +293,24 @@ def evaluate_batches(model, batches, device, bf16: bool) -> dict:
     from pfs_cli.pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
 
     model.eval()
-    errs = []
+    errs, match_hits = [], []
+    cfg = model.config
     with torch.no_grad():
         for b in batches:
-            shape = batch_shape_input(b, model.config.encoder)
+            shape = batch_shape_input(b, cfg.encoder)
             with autocast_context(device, bf16):
                 out = model(b["image"].to(device), shape=None if shape is None else shape.to(device))
-            dec = decode_viewpoints(out, model.config, top_k=1)
+            if "match_logits" in out:
+                near = nearest_view_index(b["angles_deg"].numpy(), cfg.view_azimuths_deg, cfg.view_elevations_deg)
+                match_hits += list(out["match_logits"].float().argmax(1).cpu().numpy() == near)
+            dec = decode_viewpoints(out, cfg, top_k=1)
             for pred, gt in zip(dec.angles_deg, b["angles_deg"].numpy()):
                 errs.append(geodesic_error_deg(viewpoint_to_rotation(Viewpoint(*pred)),
                                                viewpoint_to_rotation(Viewpoint(*gt))))
-    return {"acc_pi6": acc_pi6(errs), "median_err_deg": median_error(errs), "n": len(errs), "errors": errs}
+    r = {"acc_pi6": acc_pi6(errs), "median_err_deg": median_error(errs), "n": len(errs), "errors": errs}
+    if match_hits:  # share of queries whose most similar view is the nearest one (chance ~ 1/V)
+        r["match_acc"] = float(np.mean(match_hits))
+    return r
 
 
 # --- the loop ---------------------------------------------------------------------------------------
@@ -343,6 +366,7 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     ddp = world > 1
+    _check_stage_options(cfg, ddp)
     if ddp and not torch.distributed.is_initialized():
         torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
 
@@ -355,9 +379,26 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
         run.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     model = PoseNet(mcfg).to(device)
+    if cfg.init_from and not resume:
+        init_report = init_model_from(model, cfg.init_from, cfg.init_image_encoder_from_views)
+        if rank == 0:
+            run.mkdir(parents=True, exist_ok=True)
+            _append_log(run / "log.jsonl", {"step": 0, "init": init_report})
     if cfg.channels_last:
         model = model.to(memory_format=torch.channels_last)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    frozen = [n for n, prm in model.named_parameters() if any(n.startswith(f) for f in cfg.freeze)]
+    if cfg.freeze and not frozen:
+        raise TrainError(f"freeze {cfg.freeze}: no parameter name starts with these prefixes")
+    for n, prm in model.named_parameters():
+        prm.requires_grad_(n not in frozen)
+    opt = torch.optim.Adam([prm for prm in model.parameters() if prm.requires_grad], lr=cfg.lr,
+                           weight_decay=cfg.weight_decay)
+
+    def set_train_mode():
+        model.train()
+        for name, mod in model.named_modules():  # frozen parts keep their BatchNorm statistics
+            if name and any((name + ".").startswith(f) or name.startswith(f) for f in cfg.freeze):
+                mod.eval()
     start = 0
     if resume:
         if not ckpt_path.exists():
@@ -411,9 +452,9 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
             r = evaluate_batches(model, val_batches, device, cfg.bf16)
             val = {k: v for k, v in r.items() if k != "errors"}
             _append_log(log_path, {"step": step, "val": val, "time": time.time() - t_start})
-            model.train()
+            set_train_mode()
 
-    model.train()
+    set_train_mode()
     stopped_early = False
     with live:
         t_prev, c_prev = time.perf_counter(), time.process_time()
@@ -423,14 +464,29 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
             targets = {k: batch[k].to(device) for k in batch if k.endswith("_bin") or k.endswith("_offset")}
             shape = batch_shape_input(batch, cfg.encoder)
             images = batch["image"].to(device)
+            G = cfg.group_size
             with autocast_context(device, cfg.bf16):
-                out = net(images, shape=None if shape is None else shape.to(device))
-            loss, parts = pose_loss(out, targets, cfg.huber_beta)
-            if cfg.aux_match_weight > 0 and "match_logits" in out:
-                near = nearest_view_index(batch["angles_deg"].numpy(), mcfg.view_azimuths_deg, mcfg.view_elevations_deg)
-                aux = torch.nn.functional.cross_entropy(out["match_logits"].float(), torch.as_tensor(near, device=device))
+                if G > 1 and shape is not None:  # the views of a group are the same: encode them once
+                    sf = model.encode_shape(shape[::G].to(device)).repeat_interleave(G, 0)
+                    out = ({"match_logits": model.match_scores(images, sf)} if cfg.stage == "match"
+                           else net(images, sf))
+                elif cfg.stage == "match":
+                    out = {"match_logits": model.match_scores(images, model.encode_shape(shape.to(device)))}
+                else:
+                    out = net(images, shape=None if shape is None else shape.to(device))
+            aux = None
+            if "match_logits" in out and (cfg.aux_match_weight > 0 or cfg.stage == "match"):
+                tgt = view_targets(batch["angles_deg"].numpy(), mcfg.view_azimuths_deg, mcfg.view_elevations_deg,
+                                   cfg.match_sigma_deg)
+                logp = torch.log_softmax(out["match_logits"].float(), dim=1)
+                aux = -(torch.as_tensor(tgt, device=device) * logp).sum(1).mean()
                 aux_losses.append(float(aux.detach()))
-                loss = loss + cfg.aux_match_weight * aux
+            if cfg.stage == "match":
+                loss = aux
+            else:
+                loss, parts = pose_loss(out, targets, cfg.huber_beta)
+                if aux is not None:
+                    loss = loss + cfg.aux_match_weight * aux
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -478,7 +534,8 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
                "samples_per_s_steady": _rate(step_times, cfg.batch_size, warmup=2),
                "samples_per_cpu_s_steady": _rate(cpu_times, cfg.batch_size, warmup=2), "val": val,
                "world_size": world, "run_dir": str(run)}
-    if rank == 0 and (finished or budget_spent) and cfg.export:  # a spent time budget exports too (resumable)
+    # A spent time budget exports too (resumable); a 'match' stage is an initialisation (its checkpoint), not weights.
+    if rank == 0 and (finished or budget_spent) and cfg.export and cfg.stage == "pose":
         weights = str(export_run_weights(model, cfg, summary))
     summary["weights"] = weights
     if rank == 0:
@@ -486,6 +543,72 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
     if ddp:
         torch.distributed.barrier()
     return summary
+
+
+def _check_stage_options(cfg: TrainConfig, ddp: bool) -> None:
+    if cfg.stage not in ("pose", "match"):
+        raise TrainError(f"stage must be 'pose' or 'match', got {cfg.stage!r}")
+    if cfg.stage == "match" and (cfg.encoder != "mv" or cfg.fusion != "match"):
+        raise TrainError("stage 'match' trains the view encoder as a matcher: set encoder 'mv' and fusion 'match'")
+    if cfg.group_size < 1 or cfg.batch_size % cfg.group_size:
+        raise TrainError(f"group_size {cfg.group_size} must be >= 1 and divide batch_size {cfg.batch_size}")
+    if ddp and (cfg.stage == "match" or cfg.group_size > 1):
+        raise TrainError("stage 'match' and group_size > 1 run in one process only (no DDP)")
+    if cfg.match_sigma_deg < 0:
+        raise TrainError(f"match_sigma_deg must be >= 0, got {cfg.match_sigma_deg}")
+
+
+def init_model_from(model, path: str, image_encoder_from_views: bool = False) -> dict:
+    """Copy the tensors of ``path`` (a run's checkpoint.pt or a weights .pt) whose names and shapes match.
+
+    With ``image_encoder_from_views``, then copy ``shape_encoder.render_encoder.*`` into
+    ``img_encoder.*`` where the shapes match (all but the final fc). Returns counts for the log.
+    """
+    import torch
+
+    p = Path(path)
+    if not p.is_file():
+        raise TrainError(f"init_from {path}: no such file (a run's checkpoint.pt or a weights .pt)")
+    try:
+        obj = torch.load(p, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is one message
+        raise TrainError(f"init_from {path}: not a torch checkpoint ({type(e).__name__})") from None
+    src = obj.get("model", obj) if isinstance(obj, dict) else None
+    if not isinstance(src, dict) or not all(isinstance(v, torch.Tensor) for v in src.values()):
+        raise TrainError(f"init_from {path}: holds no state dict of tensors")
+    own = model.state_dict()
+    copied = {k: v for k, v in src.items() if k in own and own[k].shape == v.shape}
+    if image_encoder_from_views:
+        pre = "shape_encoder.render_encoder."
+        for k, v in list({**own, **copied}.items()):
+            if k.startswith(pre):
+                dst = "img_encoder." + k[len(pre):]
+                if dst in own and own[dst].shape == v.shape:
+                    copied[dst] = v
+    if not copied:
+        raise TrainError(f"init_from {path}: no tensor matches this model's names and shapes")
+    model.load_state_dict({**own, **copied}, strict=True)
+    return {"from": str(p), "copied": len(copied), "of": len(own)}
+
+
+def view_targets(angles_deg: np.ndarray, view_azimuths_deg, view_elevations_deg, sigma_deg: float = 0.0) -> np.ndarray:
+    """[B, 3] query viewpoints -> [B, V] target distribution over the views (float32, rows sum to 1).
+
+    ``sigma_deg`` 0: one-hot on the nearest view (:func:`nearest_view_index`); otherwise weights
+    ``exp(-(angle between the camera directions / sigma)^2 / 2)``, normalised.
+    """
+    from pfs_cli.pose import camera_direction
+
+    views = np.stack([camera_direction(a, e) for a, e in zip(view_azimuths_deg, view_elevations_deg)])
+    q = np.stack([camera_direction(float(a), float(e)) for a, e, _ in np.asarray(angles_deg)])
+    cos = np.clip(q @ views.T, -1.0, 1.0)
+    if sigma_deg <= 0:
+        out = np.zeros_like(cos)
+        out[np.arange(len(cos)), np.argmax(cos, axis=1)] = 1.0
+        return out.astype(np.float32)
+    w = np.exp(-0.5 * (np.degrees(np.arccos(cos)) / sigma_deg) ** 2)
+    w = np.maximum(w, 1e-12)
+    return (w / w.sum(axis=1, keepdims=True)).astype(np.float32)
 
 
 def nearest_view_index(angles_deg: np.ndarray, view_azimuths_deg, view_elevations_deg) -> np.ndarray:

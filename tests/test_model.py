@@ -366,3 +366,27 @@ def test_bf16_autocast_agrees_with_fp32(encoder):
                      angle_diff_deg(d32.angles_deg[:, 2], d16.angles_deg[:, 2])], axis=1)
     assert np.median(diff[same]) < 0.1 and diff[same].max() < 1.0, (np.median(diff[same]), diff[same].max())
     np.testing.assert_allclose(d16.confidence, d32.confidence, atol=0.01)
+
+
+def test_match_skip_votes_for_the_bins_of_the_matching_view():
+    """match_skip: a query identical to view k raises the azimuth / elevation logits near view k."""
+    from pfs_cli.model.posenet import match_skip_kernel
+    from pfs_cli.pose import angle_to_bin
+
+    cfg = tiny_config(fusion="match", match_skip=True)
+    k_az, k_el = match_skip_kernel(cfg, "azimuth"), match_skip_kernel(cfg, "elevation")
+    assert k_az.shape == (24, 12) and k_el.shape == (12, 12)
+    for v, (a, e) in enumerate(zip(cfg.view_azimuths_deg, cfg.view_elevations_deg)):
+        near_a = {int(angle_to_bin("azimuth", a + d)[0]) for d in (-1, 1)}
+        near_e = {int(angle_to_bin("elevation", e + d)[0]) for d in (-1, 1)}
+        assert int(k_az[:, v].argmax()) in near_a and int(k_el[:, v].argmax()) in near_e
+    m = PoseNet(cfg).eval()
+    for lin in (m.match_to_azi, m.match_to_ele):
+        lin.weight.data *= 1000  # make the skip dominate the (random) MLP
+    views = fake_shape(cfg, 1)
+    with torch.no_grad():
+        out = m(views[:, 3], shape=views)  # the query IS view 3 (azimuth 180, elevation 0)
+    assert int(out["match_logits"].argmax()) == 3
+    assert int(out["azimuth_logits"].argmax()) in (11, 12)
+    with pytest.raises(ValueError, match="match_skip"):
+        ModelConfig(match_skip=True)

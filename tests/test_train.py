@@ -194,3 +194,76 @@ def test_match_fusion_with_the_auxiliary_view_loss_trains(tiny_cache, tmp_path):
         with torch.no_grad():
             out = m(torch.rand(2, 3, 64, 64), shape=torch.rand(2, 12, 3, 32, 32))
         assert ("match_logits" in out) == has and (not has or out["match_logits"].shape == (2, 12))
+
+
+def test_view_targets_soft_and_one_hot():
+    from pfs_cli.model import PAPER_VIEW_AZIMUTHS_DEG as AZ, PAPER_VIEW_ELEVATIONS_DEG as EL
+    from pfs_cli.train import nearest_view_index, view_targets
+
+    angles = np.array([[0, 0, 0], [30, 0, 0], [0, 15, 0], [185, 28, -5]], np.float32)
+    hard = view_targets(angles, AZ, EL, 0.0)
+    assert np.allclose(hard.sum(1), 1) and hard.argmax(1).tolist() == nearest_view_index(angles, AZ, EL).tolist()
+    soft = view_targets(angles, AZ, EL, 20.0)
+    assert np.allclose(soft.sum(1), 1) and soft[0].argmax() == 0 and soft[0, 0] > 0.7
+    # half-way between two views (azimuth 0 and 60 at elevation 0; elevation 0 and 30 at azimuth 0): an even split
+    assert abs(soft[1, 0] - soft[1, 1]) < 1e-6 and soft[1, 0] > 0.3 and soft[1].argmax() in (0, 1)
+    assert abs(soft[2, 0] - soft[2, 6]) < 1e-6 and soft[2, 0] > 0.3
+
+
+def test_match_stage_then_pose_stage_from_it(tiny_cache, tmp_path):
+    """Stage 'match' trains only the view encoder (its loss falls, nothing else moves); a pose stage
+    then starts from it, with the image encoder copied from the views and the view encoder frozen."""
+    from pfs_cli.train import init_model_from
+
+    aug = {"azimuth_shift_deg": 0, "flip_prob": 0, "inplane_rot_deg": 0}
+    over = {**TINY_MODEL, "match_skip": True}
+    a = _cfg(tiny_cache, tmp_path / "a", stage="match", fusion="match", model_overrides=over, steps=30,
+             group_size=4, match_sigma_deg=20.0, augment=aug)
+    sa = train(a)
+    assert np.mean(sa["losses"][-4:]) < 0.9 * np.mean(sa["losses"][:4]), sa["losses"]
+    assert sa["weights"] is None  # a match stage is an initialisation, not shipped weights
+    ck = torch.load(Path(a.run_dir) / "checkpoint.pt", weights_only=True)["model"]
+    torch.manual_seed(a.seed)
+    from pfs_cli.model import PoseNet
+
+    fresh = PoseNet(a.model_config(32)).state_dict()
+    moved = {k for k in ck if not torch.equal(ck[k], fresh[k])}
+    assert any(k.startswith("shape_encoder.") for k in moved)
+    assert not any(k.startswith(("img_encoder.", "compress.", "fc_")) for k in moved), sorted(moved)[:5]
+
+    b = _cfg(tiny_cache, tmp_path / "b", fusion="match", model_overrides=over, steps=6, group_size=4,
+             aux_match_weight=1.0, init_from=str(Path(a.run_dir) / "checkpoint.pt"),
+             init_image_encoder_from_views=True, freeze=["shape_encoder."], augment=aug)
+    train(b)
+    ckb = torch.load(Path(b.run_dir) / "checkpoint.pt", weights_only=True)["model"]
+    for k in ck:
+        if k.startswith("shape_encoder."):  # frozen: weights and BatchNorm statistics unchanged
+            assert torch.equal(ckb[k], ck[k]), k
+    log = json.loads((Path(b.run_dir) / "log.jsonl").read_text().splitlines()[0])
+    assert log["init"]["copied"] > len([k for k in ck if k.startswith("shape_encoder.")])
+    m = PoseNet(b.model_config(32))
+    init_model_from(m, str(Path(a.run_dir) / "checkpoint.pt"), image_encoder_from_views=True)
+    sd = m.state_dict()
+    assert torch.equal(sd["img_encoder.conv1.weight"], ck["shape_encoder.render_encoder.conv1.weight"])
+    with pytest.raises(TrainError, match="no such file"):
+        init_model_from(m, str(tmp_path / "missing.pt"))
+    with pytest.raises(TrainError, match="group_size"):
+        train(_cfg(tiny_cache, tmp_path / "c", group_size=3))
+    with pytest.raises(TrainError, match="stage 'match'"):
+        train(_cfg(tiny_cache, tmp_path / "d", stage="match"))
+
+
+def test_grouped_samples_share_mesh_shift_and_flip(tiny_cache):
+    from pfs_cli.data.dataset import AugmentConfig, SampleDataset, cache_items
+    from pfs_cli.model import ModelConfig
+
+    d, man = tiny_cache
+    mc = ModelConfig(resnet_width=8, image_size_px=64, view_size_px=32, **TINY_MODEL)
+    ds = SampleDataset(cache_items(d / "cache", [man]), mc, AugmentConfig(realism=2.0), seed=3, length=64,
+                       group_size=4)
+    for g in range(4):
+        s = [ds[4 * g + i] for i in range(4)]
+        assert all(np.array_equal(s[0]["views"], x["views"]) and x["mesh_index"] == s[0]["mesh_index"] for x in s)
+        assert len({x["image"].tobytes() for x in s}) == 4  # different query images
+    half = SampleDataset(cache_items(d / "cache", [man]), mc, AugmentConfig(realism=2.0, compose_scale=0.5), seed=3)
+    assert half[0]["image"].shape == (3, 64, 64) and np.isfinite(half[0]["image"]).all()

@@ -61,6 +61,9 @@ class AugmentConfig:
     # Level 2 only: probability of clutter behind (other renders) and of an occluder in front.
     clutter_prob: float = 0.5
     occluder_prob: float = 0.3
+    # Compose at this share of the cached render's size (0.5: 4x fewer pixels to composite; for a
+    # matcher that sees the crop at the 64 px view size). 1 = full size.
+    compose_scale: float = 1.0
     # Backgrounds / textures: 'train' families and images, or 'test' (synthetic test set only).
     background_split: str = "train"
 
@@ -231,7 +234,7 @@ class SampleDataset:
     """
 
     def __init__(self, items: list[CacheItem], model_config, augment: AugmentConfig | None = None, seed: int = 0,
-                 length: int | None = None, cache_config=None):
+                 length: int | None = None, cache_config=None, group_size: int = 1):
         if not items:
             raise ValueError("no cached meshes for this dataset: build the cache (`pfs data build-cache`) "
                              "and check the manifest splits")
@@ -241,6 +244,9 @@ class SampleDataset:
         self.mc = model_config
         self.aug = augment or AugmentConfig()
         self.seed = int(seed)
+        # Keys k // group_size share the mesh, shape shift and flip (so the same views): the training
+        # loop then encodes the views once per group. 1 = every sample independent.
+        self.group_size = max(1, int(group_size))
         self.length = int(length or sum(it.n_queries for it in items))
         self.cc = cache_config or load_cache_config(Path(items[0].path).parent.parent)
         if self.mc.encoder == "mv":
@@ -284,7 +290,11 @@ class SampleDataset:
     def __getitem__(self, k: int) -> dict:
         rng = np.random.default_rng([self.seed, int(k)])
         p = self.draw_params(rng)
+        if self.group_size > 1:
+            group = self.draw_params(np.random.default_rng([self.seed, int(k) // self.group_size, 1]))
+            p.update(item=group["item"], shift_steps=group["shift_steps"], flip=group["flip"])
         p["query"] = int(rng.integers(self.items[p["item"]].n_queries))
+        p["pool"] = int(k) // 512  # clutter comes from a pool of meshes that changes every 512 keys
         return self.compose(p, rng)
 
     def compose(self, p: dict, rng) -> dict:
@@ -305,6 +315,11 @@ class SampleDataset:
             rgb = np.repeat(z[f"q{j}_grey"][..., None], 3, axis=2)
         else:
             rgb = z[f"q{j}_color"]
+        cs = float(self.aug.compose_scale)
+        if cs != 1.0:
+            side = max(8, int(round(mask.shape[0] * cs)))
+            rgb = np.asarray(Image.fromarray(rgb).resize((side, side), Image.BILINEAR))
+            mask = np.asarray(Image.fromarray(mask.astype(np.uint8) * 255).resize((side, side), Image.BILINEAR)) > 127
         rgb = rotate_about_centre(rgb, p["rot_deg"])
         mask = rotate_about_centre(mask, p["rot_deg"])
         if flip:
@@ -322,16 +337,16 @@ class SampleDataset:
             bg = np.array(background(rng, H, W, split))  # writable: clutter is pasted in place
             if rng.random() < self.aug.clutter_prob:
                 for _ in range(int(rng.integers(1, 4))):
-                    o_rgb, o_mask = self._other_render(rng)
+                    o_rgb, o_mask = self._other_render(rng, p.get("pool"))
                     _paste(bg, o_rgb, o_mask, int(rng.integers(-W // 4, W)), int(rng.integers(-H // 4, H)),
-                           rng.uniform(0.3, 0.9))
+                           rng.uniform(0.3, 0.9) * cs)
         alpha = mask.astype(np.float32)[..., None]
         img = (rgb.astype(np.float32) * alpha + bg.astype(np.float32) * (1 - alpha)).astype(np.uint8)
         box = mask_to_bbox(mask)
         if box is None:
             box = (W / 4, H / 4, W / 2, H / 2)
         if level == 2 and rng.random() < self.aug.occluder_prob:
-            o_rgb, o_mask = self._other_render(rng)
+            o_rgb, o_mask = self._other_render(rng, p.get("pool"))
             bx, by, bw, bh = box
             side = max(bw, bh)
             ang = rng.uniform(0, 2 * math.pi)  # enter from one side, covering part of the object
@@ -375,8 +390,18 @@ class SampleDataset:
         out["mesh_index"] = np.int64(p["item"])
         return out
 
-    def _other_render(self, rng):
-        it = self.items[int(rng.integers(len(self.items)))]
+    def _other_render(self, rng, pool: int | None = None):
+        """A random colour render and mask of another cached mesh (clutter, occluders).
+
+        With ``pool``, from 24 meshes fixed by (seed, pool), so their files stay open (LRU) across
+        the samples of a pool instead of one file opened per paste.
+        """
+        if pool is None:
+            idx = int(rng.integers(len(self.items)))
+        else:
+            prng = np.random.default_rng([self.seed, int(pool), 2])
+            idx = int(prng.integers(len(self.items), size=24)[int(rng.integers(24))])
+        it = self.items[idx]
         z = self.lru.file(it.path)
         j = int(rng.integers(it.n_queries))
         return z[f"q{j}_color"], z[f"q{j}_mask"]

@@ -64,6 +64,11 @@ class ModelConfig:
     # Fusion of shape and image features: 'concat' (the paper) or 'match' (concat plus the V
     # cosine similarities between the query and each view, both through the view encoder; 'mv' only).
     fusion: str = "concat"
+    # Fusion 'match' only: also add a linear map of the V similarities straight to the azimuth and
+    # elevation logits (``match_to_azi`` / ``match_to_ele``), initialised so that a view votes for the
+    # bins near its own camera angle (a Gaussian of match_skip_sigma_deg); the MLP refines on top.
+    match_skip: bool = False
+    match_skip_sigma_deg: float = 30.0
     # ResNet-18 base width of the image and view encoders (64 = paper, 32 = CPU default).
     resnet_width: int = 32
     # Side of the square query crop, pixels (224 in the paper).
@@ -121,6 +126,10 @@ class ModelConfig:
                 raise ValueError(f"bin_size_deg {self.bin_size_deg} does not divide the {angle} range")
         if self.fusion == "match" and self.encoder != "mv":
             raise ValueError("fusion 'match' needs encoder 'mv'")
+        if self.match_skip and self.fusion != "match":
+            raise ValueError("match_skip needs fusion 'match'")
+        if not self.match_skip_sigma_deg > 0:
+            raise ValueError(f"match_skip_sigma_deg must be positive, got {self.match_skip_sigma_deg}")
 
     def _check_choice(self, name: str, choices: tuple[str, ...]) -> None:
         if getattr(self, name) not in choices:
@@ -166,6 +175,25 @@ class ModelConfig:
         if unknown:
             raise ValueError(f"unknown model config field(s) {', '.join(unknown)} (made by a newer pfs?)")
         return cls(**d)
+
+
+def match_skip_kernel(config: ModelConfig, angle: str) -> Tensor:
+    """Initial ``match_to_*`` weights [n_bins, V]: Gaussian in the angle between bin centre and view.
+
+    Azimuth: circular distance between the bin centre and each view's azimuth; elevation: between
+    the bin centre and each view's elevation. Divided by the similarity scale at initialisation
+    (10), so a perfect match (cosine 1 vs 0) adds about +1 logit to the bins around its view.
+    """
+    lo = ANGLE_RANGES[angle][0]
+    size = config.bin_size_deg
+    centres = torch.tensor([lo + (b + 0.5) * size for b in range(config.n_bins(angle))], dtype=torch.float64)
+    view = torch.tensor(config.view_azimuths_deg if angle == "azimuth" else config.view_elevations_deg,
+                        dtype=torch.float64)
+    d = centres[:, None] - view[None, :]
+    if angle == "azimuth":
+        d = (d + 180.0) % 360.0 - 180.0
+    k = torch.exp(-0.5 * (d / config.match_skip_sigma_deg) ** 2)
+    return (k / 10.0).to(torch.float32)
 
 
 def normalise_images(images: Tensor, kind: str) -> Tensor:
@@ -217,6 +245,13 @@ class PoseNet(nn.Module):
         if config.fusion == "match":
             # Learnable temperature of the cosine similarities (log scale, starts at 10).
             self.match_log_scale = nn.Parameter(torch.tensor(math.log(10.0)))
+        if config.match_skip:
+            for angle in ("azimuth", "elevation"):
+                lin = nn.Linear(config.n_views, config.n_bins(angle))
+                with torch.no_grad():
+                    lin.weight.copy_(match_skip_kernel(config, angle))
+                    lin.bias.zero_()
+                setattr(self, f"match_to_{HEAD_SUFFIX[angle]}", lin)
 
     # -- encoders ---------------------------------------------------------------------------
 
@@ -260,7 +295,7 @@ class PoseNet(nn.Module):
             shape_feature = self._broadcast_shape_feature(shape_feature, image_feature.shape[0])
             parts.insert(0, shape_feature)  # shape FIRST, as in the original
             if self.config.fusion == "match":
-                match_logits = self._match_scores(images, shape_feature)
+                match_logits = self.match_scores(images, shape_feature)
                 parts.append(match_logits)
         x = self.compress(torch.cat([p.to(image_feature.dtype) for p in parts], dim=1))
         out: dict[str, Tensor] = {}
@@ -268,6 +303,9 @@ class PoseNet(nn.Module):
             suffix = HEAD_SUFFIX[angle]
             out[f"{angle}_logits"] = getattr(self, f"fc_cls_{suffix}")(x)
             out[f"{angle}_offsets"] = getattr(self, f"fc_reg_{suffix}")(x)
+            if self.config.match_skip and angle != "inplane":
+                skip = getattr(self, f"match_to_{suffix}")(match_logits.to(x.dtype))
+                out[f"{angle}_logits"] = out[f"{angle}_logits"] + skip
         if self.config.encoder != "none" and self.config.fusion == "match":
             out["match_logits"] = match_logits  # [B, V]: for the auxiliary nearest-view loss in training
         return out
@@ -290,7 +328,7 @@ class PoseNet(nn.Module):
             raise ValueError(f"shape feature batch {shape_feature.shape[0]} does not match {batch} images")
         return shape_feature
 
-    def _match_scores(self, images: Tensor, shape_feature: Tensor) -> Tensor:
+    def match_scores(self, images: Tensor, shape_feature: Tensor) -> Tensor:
         """Scaled cosine similarity of the query vs each view, both via ``render_encoder``: [B, V]."""
         cfg = self.config
         query = F.interpolate(images, size=(cfg.view_size_px, cfg.view_size_px), mode="bilinear",
