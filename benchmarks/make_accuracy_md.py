@@ -32,13 +32,16 @@ def main(out_dir: str) -> None:
                  "synthetic-baseline.json", "lmo-dev.json", "lmo-dev-main-only.json", "lmo-time.txt",
                  "lmo-time-main-only.txt"):
         shutil.copy(src / name, RES / name)
+    if (src / "synthetic-pc.json").exists():  # optional: the point-cloud model (PC=weights of run_accuracy.sh)
+        shutil.copy(src / "synthetic-pc.json", RES / "synthetic-pc.json")
     for name in ("accuracy_curve.png", "per_object.png", "error_histogram.png", "report.md"):
         if (src / "lmo-dev" / name).exists():
             shutil.copy(src / "lmo-dev" / name, RES / f"lmo-dev-{name}")
     for i in range(4):
         shutil.copy(src / f"horse_{i:02d}.json", RES / f"horse_{i:02d}.json")
 
-    syn = {k: json.loads((RES / f"synthetic-{k}.json").read_text()) for k in ("mv", "mv-random-shape", "mv-bf16", "baseline")}
+    syn = {k: json.loads((RES / f"synthetic-{k}.json").read_text())
+           for k in ("mv", "mv-random-shape", "mv-bf16", "baseline", "pc") if (RES / f"synthetic-{k}.json").exists()}
     lmo = json.loads((RES / "lmo-dev.json").read_text())
     lmo_main = json.loads((RES / "lmo-dev-main-only.json").read_text())
     t_all = (RES / "lmo-time.txt").read_text().strip()
@@ -49,7 +52,8 @@ def main(out_dir: str) -> None:
     L = ["# Accuracy", "",
          "Produced by `bash benchmarks/run_accuracy.sh WEIGHTS BASELINE TESTSET LMO OUT` and",
          "`python benchmarks/make_accuracy_md.py OUT` (this file and `results/accuracy/` are written by",
-         "the second). Weights: `%s` (sha256 `%s`), trained by `pfs train --config benchmarks/train_configs/mv_match.json`;" % (w["name"], str(w["sha256"])[:16]),
+         "the second). Weights: `%s` (sha256 `%s`), trained by `pfs train --config benchmarks/train_configs/match_pretrain.json`"
+         " then `pfs train --config benchmarks/train_configs/mv_default.json`;" % (w["name"], str(w["sha256"])[:16]),
          "Baseline: `benchmarks/train_configs/baseline.json`. Budgets and what was tried: [trials.md](trials.md).", "",
          "## Novel objects, synthetic (`pfs eval synthetic`)", "",
          f"{syn['mv']['testset']['n_samples']} samples of {syn['mv']['testset']['n_meshes']} held-out meshes "
@@ -57,15 +61,21 @@ def main(out_dir: str) -> None:
          "pybullet and procedural shapes; textures and backgrounds not used in training). Acc_pi/6 (%) / MedErr (deg):", "",
          "| method | " + " | ".join(cats) + " | mean over categories | all samples |",
          "|---|" + "---|" * (len(cats) + 2)]
-    rows = [("Baseline (no shape)", "baseline"), ("Ours (MV)", "mv"), ("Ours (MV), random shape", "mv-random-shape"),
-            ("Ours (MV), bf16 autocast", "mv-bf16")]
+    rows = [("Baseline (no shape)", "baseline"), ("Ours (PC)", "pc"), ("Ours (MV)", "mv"),
+            ("Ours (MV), random shape", "mv-random-shape"), ("Ours (MV), bf16 autocast", "mv-bf16")]
+    readme_rows = ["| method | Acc_pi/6 (%) | MedErr (deg) |", "|---|---|---|"]
     for label, k in rows:
+        if k not in syn:
+            L.append(f"| {label} | not trained (see trials.md) |" + " |" * (len(cats) + 1))
+            continue
         r = syn[k]
         cells = [f"{f(r['per_category'][c]['acc_pi6'])} / {f(r['per_category'][c]['median_err_deg'])}" for c in cats]
         m, o = r["mean_over_categories"], r["overall"]
         L.append(f"| {label} | " + " | ".join(cells) + f" | {f(m['acc_pi6'])} / {f(m['median_err_deg'])} | "
                  f"{f(o['acc_pi6'])} / {f(o['median_err_deg'])} |")
-    L += ["| Ours (PC) | not trained (see trials.md) | | | | | |", "",
+        if k != "mv-bf16":
+            readme_rows.append(f"| {label} | {f(o['acc_pi6'])} | {f(o['median_err_deg'])} |")
+    L += ["",
           "Targets of issue 6 for the default model: Ours (MV) >= 80% / <= 12 deg on novel objects, "
           "+10 points over the Baseline and over the random shape.", "",
           "## Real photos: lmo-dev (`pfs eval bop`)", "",
@@ -114,6 +124,19 @@ def main(out_dir: str) -> None:
                  f"{vg['azimuth']:.0f}, {vg['elevation']:.0f}, {vg['inplane']:.0f} | {err:.1f} |")
     del np
     (ROOT / "benchmarks" / "accuracy.md").write_text("\n".join(L) + "\n")
+    # the README's summary table, between its markers (so that it is never typed by hand either)
+    readme = ROOT / "README.md"
+    text = readme.read_text()
+    a, b = "<!-- accuracy-table:start -->", "<!-- accuracy-table:end -->"
+    if a in text and b in text:
+        bl = (lmo.get("baselines") or {})
+        lm = (f"Real photos, lmo-dev ({lmo['n_instances']} instances of 4 objects never trained on, ground-truth "
+              f"boxes): Ours (MV) Acc_pi/6 {f(lmo['acc_pi6'])}%, MedErr {f(lmo['median_err_deg'])} deg; "
+              + "; ".join(f"{k.replace('_', ' ')} {f(v.get('acc_pi6'))}%" for k, v in bl.items()) + ".")
+        block = "\n".join([a, "", f"Novel objects, synthetic ({syn['mv']['testset']['n_samples']} samples of "
+                           f"{syn['mv']['testset']['n_meshes']} held-out meshes), all samples:", "",
+                           *readme_rows, "", lm, "", b])
+        readme.write_text(text[:text.index(a)] + block + text[text.index(b) + len(b):])
     print("wrote benchmarks/accuracy.md")
 
 

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The accuracy benchmarks of benchmarks/accuracy.md, exactly as recorded.
 #   bash benchmarks/run_accuracy.sh WEIGHTS.pt BASELINE.pt TESTSET_DIR LMO_DIR OUT_DIR
+#   PC=pc-weights.pt bash benchmarks/run_accuracy.sh ...   # also the point-cloud model's row
 set -euo pipefail
 W=${1:?weights}; B=${2:?baseline weights}; T=${3:?synthetic test set}; L=${4:?lmo-dev}; O=${5:?out dir}
 PFS=${PFS:-.venv/bin/pfs}
@@ -9,6 +10,9 @@ $PFS eval synthetic "$T" --weights "$W" --out "$O/synthetic-mv" --json > "$O/syn
 $PFS eval synthetic "$T" --weights "$W" --random-shape --out "$O/synthetic-mv-random-shape" --json > "$O/synthetic-mv-random-shape.json"
 $PFS eval synthetic "$T" --weights "$W" --bf16 --json > "$O/synthetic-mv-bf16.json"
 $PFS eval synthetic "$T" --weights "$B" --out "$O/synthetic-baseline" --json > "$O/synthetic-baseline.json"
+if [ -n "${PC:-}" ]; then
+  $PFS eval synthetic "$T" --weights "$PC" --out "$O/synthetic-pc" --json > "$O/synthetic-pc.json"
+fi
 /usr/bin/time -f "%e s wall" -o "$O/lmo-time.txt" \
   $PFS eval bop "$L" --objects 1,6,8,10 --min-visib 0.8 --box gt_visib --weights "$W" \
     --baseline-weights "$B" --random-shape --out "$O/lmo-dev" --json > "$O/lmo-dev.json"
