@@ -397,7 +397,7 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
     def set_train_mode():
         model.train()
         for name, mod in model.named_modules():  # frozen parts keep their BatchNorm statistics
-            if name and any((name + ".").startswith(f) or name.startswith(f) for f in cfg.freeze):
+            if name and any((name + ".").startswith(f) for f in cfg.freeze):
                 mod.eval()
     start = 0
     if resume:
@@ -466,12 +466,11 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
             images = batch["image"].to(device)
             G = cfg.group_size
             with autocast_context(device, cfg.bf16):
-                if G > 1 and shape is not None:  # the views of a group are the same: encode them once
-                    sf = model.encode_shape(shape[::G].to(device)).repeat_interleave(G, 0)
+                if shape is not None and (G > 1 or cfg.stage == "match"):
+                    sf = model.encode_shape(shape[::G].to(device))  # a group's views are the same: once
+                    sf = sf.repeat_interleave(G, 0) if G > 1 else sf
                     out = ({"match_logits": model.match_scores(images, sf)} if cfg.stage == "match"
                            else net(images, sf))
-                elif cfg.stage == "match":
-                    out = {"match_logits": model.match_scores(images, model.encode_shape(shape.to(device)))}
                 else:
                     out = net(images, shape=None if shape is None else shape.to(device))
             aux = None
@@ -597,11 +596,7 @@ def view_targets(angles_deg: np.ndarray, view_azimuths_deg, view_elevations_deg,
     ``sigma_deg`` 0: one-hot on the nearest view (:func:`nearest_view_index`); otherwise weights
     ``exp(-(angle between the camera directions / sigma)^2 / 2)``, normalised.
     """
-    from pfs_cli.pose import camera_direction
-
-    views = np.stack([camera_direction(a, e) for a, e in zip(view_azimuths_deg, view_elevations_deg)])
-    q = np.stack([camera_direction(float(a), float(e)) for a, e, _ in np.asarray(angles_deg)])
-    cos = np.clip(q @ views.T, -1.0, 1.0)
+    cos = _camera_cosines(angles_deg, view_azimuths_deg, view_elevations_deg)
     if sigma_deg <= 0:
         out = np.zeros_like(cos)
         out[np.arange(len(cos)), np.argmax(cos, axis=1)] = 1.0
@@ -613,11 +608,16 @@ def view_targets(angles_deg: np.ndarray, view_azimuths_deg, view_elevations_deg,
 
 def nearest_view_index(angles_deg: np.ndarray, view_azimuths_deg, view_elevations_deg) -> np.ndarray:
     """[B, 3] query viewpoints -> [B] index of the view whose camera direction is nearest (int64)."""
+    return np.argmax(_camera_cosines(angles_deg, view_azimuths_deg, view_elevations_deg), axis=1).astype(np.int64)
+
+
+def _camera_cosines(angles_deg: np.ndarray, view_azimuths_deg, view_elevations_deg) -> np.ndarray:
+    """[B, V] cosines between each query's camera direction and each view's (clipped to [-1, 1])."""
     from pfs_cli.pose import camera_direction
 
     views = np.stack([camera_direction(a, e) for a, e in zip(view_azimuths_deg, view_elevations_deg)])
     q = np.stack([camera_direction(float(a), float(e)) for a, e, _ in np.asarray(angles_deg)])
-    return np.argmax(q @ views.T, axis=1).astype(np.int64)
+    return np.clip(q @ views.T, -1.0, 1.0)
 
 
 def train_ds_per_rank(cfg: TrainConfig, world: int) -> int:
