@@ -19,6 +19,7 @@ The shape-less Baseline ("none") has no shape encoder at all.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .resnet import ResNet18
@@ -81,3 +82,40 @@ class PointNetEncoder(nn.Module):
         x = self.relu(self.bn2(self.conv2(x)))
         x = self.bn3(self.conv3(x))  # no ReLU after the last layer
         return torch.amax(x, dim=2)
+
+
+# EfficientNet-Lite0 blocks kept by the spatial matcher: through stage 6 (192 channels, stride 32).
+MATCH_TRUNK_BLOCKS = 15
+
+
+class SpatialMatchEncoder(nn.Module):
+    """Images [N, 3, H, W] in [0, 1] -> spatial match features [N, C * grid * grid].
+
+    Fusion 'match' with ``match_encoder: effnet_lite0``: an EfficientNet-Lite0 trunk (ImageNet
+    initialised in training, through stage 6) on the grey-scale image resized to ``size_px``, its
+    feature map average-pooled to ``grid x grid`` cells and flattened. Unlike a globally pooled
+    feature, the cells keep where parts of the object are, which is what tells viewpoints apart
+    (benchmarks/trials.md, run 7). Query and views both go through it; their cosine is the match.
+    """
+
+    def __init__(self, size_px: int = 112, grid: int = 4):
+        super().__init__()
+        from .efficientnet import EfficientNetLite0
+
+        self.size_px, self.grid = int(size_px), int(grid)
+        self.net = EfficientNetLite0(n_blocks=MATCH_TRUNK_BLOCKS)
+        # Learnable temperature of the match cosines (log scale).
+        self.log_scale = nn.Parameter(torch.tensor(3.0))
+
+    @property
+    def out_dim(self) -> int:
+        return self.net.map_channels * self.grid * self.grid
+
+    def forward(self, images: Tensor) -> Tensor:
+        from .efficientnet import signed_norm
+
+        grey = (images * images.new_tensor([0.299, 0.587, 0.114]).view(3, 1, 1)).sum(-3, keepdim=True)
+        x = F.interpolate(grey, size=(self.size_px, self.size_px), mode="bilinear", align_corners=False,
+                          antialias=True)
+        fmap = self.net.forward_map(signed_norm(x).expand(-1, 3, -1, -1))
+        return F.adaptive_avg_pool2d(fmap, self.grid).flatten(1)

@@ -36,10 +36,11 @@ from torch import Tensor, nn
 
 from pfs_cli.pose import ANGLE_NAMES, ANGLE_RANGES, BIN_SIZE_DEG, n_bins
 
-from .encoders import ImageEncoder, MultiViewEncoder, PointNetEncoder
+from .encoders import MATCH_TRUNK_BLOCKS, ImageEncoder, MultiViewEncoder, PointNetEncoder, SpatialMatchEncoder
 
 ENCODER_KINDS = ("mv", "pc", "none")
 FUSION_KINDS = ("concat", "match")
+MATCH_ENCODERS = ("views", "effnet_lite0")
 NORMALISATIONS = ("none", "imagenet")
 ANGLE_CONVENTIONS = ("pfs-v1", "starmap")
 VIEW_STYLES = ("pfs", "blender-original")
@@ -69,6 +70,14 @@ class ModelConfig:
     # bins near its own camera angle (a Gaussian of match_skip_sigma_deg); the MLP refines on top.
     match_skip: bool = False
     match_skip_sigma_deg: float = 30.0
+    # Fusion 'match' only: where the similarities come from. 'views': the view encoder's pooled
+    # features; 'effnet_lite0': a separate EfficientNet-Lite0 trunk (``match_encoder``, ImageNet
+    # initialised in training) comparing grey feature maps on a match_grid x match_grid grid, at
+    # match_size_px (pfs_cli.model.encoders.SpatialMatchEncoder). Its view features are part of the
+    # shape feature, after the V * F concatenation part.
+    match_encoder: str = "views"
+    match_size_px: int = 112
+    match_grid: int = 4
     # ResNet-18 base width of the image and view encoders (64 = paper, 32 = CPU default).
     resnet_width: int = 32
     # Side of the square query crop, pixels (224 in the paper).
@@ -107,6 +116,7 @@ class ModelConfig:
         object.__setattr__(self, "bin_size_deg", float(self.bin_size_deg))
         self._check_choice("encoder", ENCODER_KINDS)
         self._check_choice("fusion", FUSION_KINDS)
+        self._check_choice("match_encoder", MATCH_ENCODERS)
         self._check_choice("view_norm", NORMALISATIONS)
         self._check_choice("query_norm", NORMALISATIONS)
         self._check_choice("angle_convention", ANGLE_CONVENTIONS)
@@ -128,6 +138,11 @@ class ModelConfig:
             raise ValueError("fusion 'match' needs encoder 'mv'")
         if self.match_skip and self.fusion != "match":
             raise ValueError("match_skip needs fusion 'match'")
+        if self.match_encoder != "views" and self.fusion != "match":
+            raise ValueError(f"match_encoder {self.match_encoder!r} needs fusion 'match'")
+        if self.match_size_px < 32 or self.match_grid < 1:
+            raise ValueError(f"match_size_px must be >= 32 and match_grid >= 1, got {self.match_size_px}, "
+                             f"{self.match_grid}")
         if not self.match_skip_sigma_deg > 0:
             raise ValueError(f"match_skip_sigma_deg must be positive, got {self.match_skip_sigma_deg}")
 
@@ -150,15 +165,30 @@ class ModelConfig:
         return len(self.view_azimuths_deg)
 
     @property
-    def shape_feature_dim(self) -> int:
-        """Size of the shape feature: V * F ('mv'), 1024 ('pc'), 0 ('none')."""
+    def concat_shape_dim(self) -> int:
+        """Size of the shape feature part fed to ``compress``: V * F ('mv'), 1024 ('pc'), 0 ('none')."""
         return {"mv": self.n_views * self.view_feature_dim, "pc": PointNetEncoder.out_dim, "none": 0}[self.encoder]
+
+    @property
+    def match_feature_dim(self) -> int:
+        """Per-view size of the spatial match feature (match_encoder 'effnet_lite0'), else 0."""
+        if self.match_encoder != "effnet_lite0":
+            return 0
+        from .efficientnet import LITE0_STAGES
+
+        channels = [c for _, _, _, c, r in LITE0_STAGES for _ in range(r)][MATCH_TRUNK_BLOCKS - 1]
+        return channels * self.match_grid ** 2
+
+    @property
+    def shape_feature_dim(self) -> int:
+        """Size of the (cacheable) shape feature: the concat part, then V x the match feature."""
+        return self.concat_shape_dim + self.n_views * self.match_feature_dim
 
     @property
     def fused_dim(self) -> int:
         """Input size of ``compress.0``."""
         extra = self.n_views if self.fusion == "match" else 0
-        return self.shape_feature_dim + self.img_feature_dim + extra
+        return self.concat_shape_dim + self.img_feature_dim + extra
 
     def n_bins(self, angle: str) -> int:
         return n_bins(angle, self.bin_size_deg)
@@ -245,6 +275,8 @@ class PoseNet(nn.Module):
         if config.fusion == "match":
             # Learnable temperature of the cosine similarities (log scale, starts at 10).
             self.match_log_scale = nn.Parameter(torch.tensor(math.log(10.0)))
+        if config.match_encoder == "effnet_lite0":
+            self.match_encoder = SpatialMatchEncoder(config.match_size_px, config.match_grid)
         if config.match_skip:
             for angle in ("azimuth", "elevation"):
                 lin = nn.Linear(config.n_views, config.n_bins(angle))
@@ -273,7 +305,11 @@ class PoseNet(nn.Module):
         if shape is None:
             raise ValueError(f"encoder {kind!r} needs a shape input ({'views' if kind == 'mv' else 'points'})")
         if kind == "mv":
-            return self.shape_encoder(normalise_images(shape, self.config.view_norm))
+            feature = self.shape_encoder(normalise_images(shape, self.config.view_norm))
+            if self.config.match_encoder == "effnet_lite0":
+                match = self.match_encoder(shape.flatten(0, 1)).reshape(shape.shape[0], -1)
+                feature = torch.cat([feature, match.to(feature.dtype)], dim=1)
+            return feature
         return self.shape_encoder(shape)
 
     # -- forward ----------------------------------------------------------------------------
@@ -293,7 +329,7 @@ class PoseNet(nn.Module):
         parts = [image_feature]
         if self.config.encoder != "none":
             shape_feature = self._broadcast_shape_feature(shape_feature, image_feature.shape[0])
-            parts.insert(0, shape_feature)  # shape FIRST, as in the original
+            parts.insert(0, shape_feature[:, : self.config.concat_shape_dim])  # shape FIRST, as in the original
             if self.config.fusion == "match":
                 match_logits = self.match_scores(images, shape_feature)
                 parts.append(match_logits)
@@ -329,8 +365,18 @@ class PoseNet(nn.Module):
         return shape_feature
 
     def match_scores(self, images: Tensor, shape_feature: Tensor) -> Tensor:
-        """Scaled cosine similarity of the query vs each view, both via ``render_encoder``: [B, V]."""
+        """Scaled cosine similarity of the query vs each view: [B, V].
+
+        Both through ``render_encoder`` (match_encoder 'views') or through ``match_encoder``
+        (spatial features, compared after removing their mean over the views).
+        """
         cfg = self.config
+        if cfg.match_encoder == "effnet_lite0":
+            query_feature = self.match_encoder(images)
+            view_features = shape_feature[:, cfg.concat_shape_dim:].reshape(
+                shape_feature.shape[0], cfg.n_views, cfg.match_feature_dim)
+            cos = F.cosine_similarity(query_feature.unsqueeze(1).to(view_features.dtype), view_features, dim=2)
+            return (cos - cos.mean(1, keepdim=True)) * self.match_encoder.log_scale.exp()
         query = F.interpolate(images, size=(cfg.view_size_px, cfg.view_size_px), mode="bilinear",
                               align_corners=False, antialias=True)
         query_feature = self.shape_encoder.render_encoder(normalise_images(query, cfg.view_norm))
