@@ -702,6 +702,7 @@ def eval_synthetic_cmd(
     random_shape: Annotated[bool, typer.Option("--random-shape", help="Give each sample another mesh's shape.")] = False,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Folder for report.json and report.md.")] = None,
     limit: Annotated[Optional[int], typer.Option(help="Only the first N samples.")] = None,
+    tta: Annotated[bool, typer.Option("--tta", help="Average over 4 shape azimuth shifts x mirror (8 passes).")] = False,
     bf16: Bf16Opt = False,
     as_json: JsonOpt = False,
 ):
@@ -710,7 +711,7 @@ def eval_synthetic_cmd(
     from .weights import DEFAULT_WEIGHTS_NAME
 
     rep = evaluate_synthetic(weights or DEFAULT_WEIGHTS_NAME, testset, out_dir=out, bf16=bf16, limit=limit,
-                             random_shape=random_shape)
+                             random_shape=random_shape, tta=tta)
     if as_json:
         print(json.dumps(rep))
     else:

@@ -98,11 +98,13 @@ def _load_testset(testset_dir: Path):
 
 def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
                        batch_size: int = 32, device: str = "cpu", bf16: bool = False, limit: int | None = None,
-                       random_shape: bool = False) -> dict:
+                       random_shape: bool = False, tta: bool = False) -> dict:
     """Run ``weights`` (a name, a path, or a PoseNet) on the test set; write report.json / report.md.
 
     ``random_shape``: give every sample the shape of ANOTHER test mesh (a fixed derangement of the
     meshes, seed 0): the gap to the true-shape result is what the shape input adds.
+    ``tta``: average over the shape shifts and mirrors of
+    :data:`pfs_cli.model.decode.TTA_TRANSFORMS` (encoder 'mv'; 8 forward passes per sample).
 
     Returns the report dict: ``overall`` {acc_pi6, median_err_deg, n}, ``per_category``
     {cat: {...}}, ``mean_over_categories`` {acc_pi6, median_err_deg}, weights id, test set info.
@@ -111,6 +113,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
 
     from pfs_cli.evaluate import acc_pi6, median_error
     from pfs_cli.model import PoseNet, autocast_context, decode_viewpoints
+    from pfs_cli.model.decode import TTA_TRANSFORMS, average_outputs, untransform_outputs
     from pfs_cli.pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
 
     from .data.cache import load_cache_config
@@ -133,36 +136,39 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         raise SyntheticTestsetError(f"the weights want {mc.view_size_px} px views, the test set has {cc.view_size_px}: "
                            f"rebuild it with view_size_px={mc.view_size_px}")
     n = len(ts["images"]) if not limit else min(limit, len(ts["images"]))
-    grids: dict[int, np.ndarray] = {}
-    points: dict[int, np.ndarray] = {}
     items = sorted({int(v) for v in ts["item"]})
     shape_of = {it: it for it in items}
     if random_shape and len(items) > 1:
         shift = int(np.random.default_rng(0).integers(1, len(items)))
         shape_of = {it: items[(k + shift) % len(items)] for k, it in enumerate(items)}
 
-    def shape_input(idx):
+    if tta and mc.encoder != "mv":
+        raise SyntheticTestsetError("test-time augmentation needs encoder 'mv' (views)")
+    transforms = TTA_TRANSFORMS if tta else ((0.0, False),)
+
+    features: dict[tuple, torch.Tensor] = {}  # (mesh, shift, flip) -> shape feature: each encoded once
+
+    def shape_feature(it: int, shift_deg: float, flip: bool):
+        key = (it, shift_deg, flip)
+        if key not in features:
+            path = tdir / "cache" / "samples" / f"{ts['ids'][it]}.npz"
+            with np.load(path) as z:
+                if mc.encoder == "mv":
+                    v = select_views(z["views"], cc.view_az_step_deg, cc.view_elevations_deg, mc.view_azimuths_deg,
+                                     mc.view_elevations_deg, int(round(shift_deg / cc.view_az_step_deg)), flip)
+                    x = np.repeat(v[:, None], 3, axis=1).astype(np.float32) / 255.0
+                else:
+                    pts = z["points"].astype(np.float32)
+                    sel = np.random.default_rng(it).choice(len(pts), mc.n_points, replace=len(pts) < mc.n_points)
+                    x = np.ascontiguousarray(pts[sel].T)
+            with autocast_context(device, bf16):
+                features[key] = model.encode_shape(torch.as_tensor(x)[None].to(device))[0]
+        return features[key]
+
+    def shape_input(idx, shift_deg=0.0, flip=False):
         if mc.encoder == "none":
             return None
-        out = []
-        for i in idx:
-            it = shape_of[int(ts["item"][i])]
-            path = tdir / "cache" / "samples" / f"{ts['ids'][it]}.npz"
-            if mc.encoder == "mv":
-                if it not in grids:
-                    with np.load(path) as z:
-                        grids[it] = z["views"]
-                v = select_views(grids[it], cc.view_az_step_deg, cc.view_elevations_deg, mc.view_azimuths_deg,
-                                 mc.view_elevations_deg)
-                out.append(np.repeat(v[:, None], 3, axis=1).astype(np.float32) / 255.0)
-            else:
-                if it not in points:
-                    with np.load(path) as z:
-                        pts = z["points"].astype(np.float32)
-                    sel = np.random.default_rng(it).choice(len(pts), mc.n_points, replace=len(pts) < mc.n_points)
-                    points[it] = np.ascontiguousarray(pts[sel].T)
-                out.append(points[it])
-        return torch.as_tensor(np.stack(out)).to(device)
+        return torch.stack([shape_feature(shape_of[int(ts["item"][i])], shift_deg, flip) for i in idx])
 
     errs = []
     t0 = time.perf_counter()
@@ -173,8 +179,12 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
             if mc.image_size_px != imgs.shape[-1]:
                 imgs = torch.nn.functional.interpolate(imgs, size=(mc.image_size_px,) * 2, mode="bilinear",
                                                        antialias=True, align_corners=False)
-            with autocast_context(device, bf16):
-                out = model(imgs, shape=shape_input(idx))
+            outs = []
+            for shift_deg, flip in transforms:
+                with autocast_context(device, bf16):
+                    o = model(imgs.flip(-1) if flip else imgs, shape_input(idx, shift_deg, flip))
+                outs.append(untransform_outputs(o, shift_deg, flip, mc))
+            out = average_outputs(outs) if len(outs) > 1 else outs[0]
             dec = decode_viewpoints(out, mc, top_k=1)
             for pred, gt in zip(dec.angles_deg, ts["angles_deg"][idx]):
                 errs.append(geodesic_error_deg(viewpoint_to_rotation(Viewpoint(*pred)),
@@ -188,6 +198,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     report = {
         "weights": wid,
         "random_shape": bool(random_shape),
+        "tta": bool(tta),
         "model_config": mc.to_dict(),
         "testset": {"dir": str(tdir), **{k: info[k] for k in ("seed", "n_samples", "n_meshes", "created")}},
         "overall": {"acc_pi6": acc_pi6(errs), "median_err_deg": median_error(errs), "n": int(len(errs))},

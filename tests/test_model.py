@@ -22,7 +22,8 @@ from pfs_cli.model import (
     starmap_to_pfs_deg,
     targets_from_angles,
 )
-from pfs_cli.pose import ANGLE_NAMES, Viewpoint, angle_to_bin, camera_direction, n_bins, viewpoint_to_rotation
+from pfs_cli.pose import (ANGLE_NAMES, Viewpoint, angle_to_bin, camera_direction, geodesic_error_deg, n_bins,
+                          viewpoint_to_rotation)
 
 N_BINS = {name: n_bins(name) for name in ANGLE_NAMES}
 
@@ -390,3 +391,35 @@ def test_match_skip_votes_for_the_bins_of_the_matching_view():
     assert int(out["azimuth_logits"].argmax()) in (11, 12)
     with pytest.raises(ValueError, match="match_skip"):
         ModelConfig(match_skip=True)
+
+
+@pytest.mark.parametrize("shift_deg,flip", [(0.0, True), (15.0, False), (45.0, True), (30.0, False)])
+def test_untransform_outputs_recovers_the_original_viewpoint(shift_deg, flip):
+    """Outputs peaked at the TRANSFORMED label (shape shifted / mirrored, as in training) decode,
+    after untransform_outputs, to the original viewpoint; averaging agreeing outputs keeps it."""
+    from pfs_cli.data.dataset import transform_label
+    from pfs_cli.model.decode import average_outputs, targets_from_angles, untransform_outputs
+
+    rng = np.random.default_rng(int(shift_deg) + flip)
+    angles = np.stack([rng.uniform(0, 360, 6), rng.uniform(-80, 80, 6), rng.uniform(-170, 170, 6)], 1)
+
+    def peaked(a):
+        t = targets_from_angles(a[:, 0], a[:, 1], a[:, 2])
+        out = {}
+        for name in ANGLE_NAMES:
+            logits = torch.full((len(a), N_BINS[name]), -20.0)
+            logits[torch.arange(len(a)), t[f"{name}_bin"]] = 20.0
+            off = torch.zeros(len(a), N_BINS[name])
+            off[torch.arange(len(a)), t[f"{name}_bin"]] = torch.atanh(t[f"{name}_offset"].clamp(-0.999, 0.999))
+            out[f"{name}_logits"], out[f"{name}_offsets"] = logits, off
+        return out
+
+    transformed = np.stack([transform_label(a, shift_deg, flip) for a in angles])
+    back = untransform_outputs(peaked(transformed), shift_deg, flip)
+    for out in (back, average_outputs([back, peaked(angles)])):
+        dec = decode_viewpoints(out, top_k=1)
+        for pred, gt in zip(dec.angles_deg, angles):
+            err = geodesic_error_deg(viewpoint_to_rotation(Viewpoint(*pred)), viewpoint_to_rotation(Viewpoint(*gt)))
+            assert err < 0.05, (pred, gt)
+    with pytest.raises(ValueError, match="multiple"):
+        untransform_outputs(peaked(angles), 10.0, False)

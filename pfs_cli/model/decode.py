@@ -187,3 +187,46 @@ def pose_loss(outputs: dict[str, Tensor], targets: dict[str, Tensor],
         parts[f"{name}_cls"], parts[f"{name}_reg"] = cls.detach(), reg.detach()
         total = cls + reg if total is None else total + cls + reg
     return total, parts
+
+
+# -- test-time augmentation --------------------------------------------------------------------
+
+# The shape transforms of test-time augmentation: (azimuth shift of the shape, deg; mirror).
+# Training draws shifts in +-45 deg (AugmentConfig.azimuth_shift_deg) and mirrors half the samples.
+TTA_TRANSFORMS = tuple((float(s), f) for f in (False, True) for s in (0, 15, 30, 45))
+
+
+def untransform_outputs(outputs: dict[str, Tensor], shift_deg: float, flip: bool, config=None) -> dict[str, Tensor]:
+    """Head outputs for a transformed input -> outputs for the original one.
+
+    The transformed input is the query (mirrored if ``flip``) with the views of the shape
+    ``[S] Rz(shift) M`` (:func:`pfs_cli.data.dataset.select_views`), whose label is
+    ``transform_label(angles, shift, flip)``: azimuth ``+-(a + shift)``, in-plane ``+-i``. So a
+    mirror reverses the azimuth and in-plane bins (``b -> n - 1 - b``, offsets negated) and the
+    shift rolls the azimuth bins back by ``shift / bin size`` (a multiple of the bin size).
+    """
+    size = float(config.bin_size_deg) if config is not None else BIN_SIZE_DEG
+    k = shift_deg / size
+    if abs(k - round(k)) > 1e-6:
+        raise ValueError(f"shift {shift_deg} deg is not a multiple of the {size} deg bins")
+    out = dict(outputs)
+    for angle in ("azimuth", "inplane"):
+        logits, offsets = outputs[f"{angle}_logits"], outputs[f"{angle}_offsets"]
+        if flip:
+            logits, offsets = logits.flip(1), -offsets.flip(1)
+        if angle == "azimuth" and round(k):
+            logits, offsets = logits.roll(-int(round(k)), 1), offsets.roll(-int(round(k)), 1)
+        out[f"{angle}_logits"], out[f"{angle}_offsets"] = logits, offsets
+    out.pop("match_logits", None)  # per-view scores do not map back bin by bin
+    return out
+
+
+def average_outputs(outputs: list[dict[str, Tensor]]) -> dict[str, Tensor]:
+    """Mean of the bin probabilities and of the tanh offsets (as logits / raw offsets again)."""
+    avg: dict[str, Tensor] = {}
+    for angle in ANGLE_NAMES:
+        p = torch.stack([torch.softmax(o[f"{angle}_logits"].float(), 1) for o in outputs]).mean(0)
+        t = torch.stack([torch.tanh(o[f"{angle}_offsets"].float()) for o in outputs]).mean(0)
+        avg[f"{angle}_logits"] = torch.log(p.clamp_min(1e-12))
+        avg[f"{angle}_offsets"] = torch.atanh(t.clamp(-0.999999, 0.999999))
+    return avg
