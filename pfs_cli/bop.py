@@ -736,6 +736,7 @@ def run_bop_eval(
         "split": ds.split,
         "method": method_name,
         "weights": getattr(predictor, "weights_id", None),
+        "tta": getattr(predictor, "tta", None),
         "filter": {"objects": ds.eval_obj_ids, "min_visib": ds.min_visib},
         "box_source": ds.box_source,
         "frame": "egocentric R_obj2cam of the model file's frame (OpenCV camera); t in model units (mm)",
@@ -751,6 +752,7 @@ def run_bop_eval(
             if m.shape == "random"
             else "an extra predictor, same instances",
             "weights": getattr(m.predictor, "weights_id", None),
+            "tta": getattr(m.predictor, "tta", None),
             **method_summaries[m.name],
         }
     if out_dir is None:

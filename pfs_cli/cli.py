@@ -271,12 +271,14 @@ WeightsOpt = Annotated[
     Optional[str], typer.Option("--weights", "-w", help="Shipped weights name or a .pt file (default: pfs-mv-default).")
 ]
 Bf16Opt = Annotated[bool, typer.Option("--bf16/--fp32", help="bfloat16 autocast on the CPU (faster; see benchmarks/).")]
+TtaOpt = Annotated[bool, typer.Option("--tta/--no-tta", help="Average 8 passes over shape azimuth shifts and mirrors "
+                                      "(more accurate, 8x the network time per image; see benchmarks/accuracy.md).")]
 
 
-def _predictor(weights, bf16, batch_size=32):
+def _predictor(weights, bf16, batch_size=32, tta=True):
     from .predict import Predictor
 
-    p = Predictor(weights, bf16=bf16, batch_size=batch_size)
+    p = Predictor(weights, bf16=bf16, batch_size=batch_size, tta=tta)
     if not p.trained:
         print(f"warning: weights {p.weights_id['name']} are {p.weights_id['kind']}: the poses are not meaningful",
               file=sys.stderr)
@@ -291,6 +293,7 @@ def embed_shape_cmd(
     weights: WeightsOpt = None,
     up: UpOpt = "y",
     bf16: Bf16Opt = False,
+    tta: TtaOpt = True,
     as_json: JsonOpt = False,
 ):
     """Encode a mesh once (views or points) and save its shape embedding, for many predictions."""
@@ -303,14 +306,15 @@ def embed_shape_cmd(
         from .embedding import EmbeddingError
 
         raise EmbeddingError(f"{out}: embedding files end in .npz; choose an .npz output path")
-    predictor = _predictor(weights, bf16)
+    predictor = _predictor(weights, bf16, tta=tta)
     t0 = time.perf_counter()
     mesh = load_mesh(mesh_path, up=up)
     emb = predictor.embed_mesh(mesh)
     save_embedding(emb, out)
     dt = time.perf_counter() - t0
     info = {"embedding": str(out), "mesh": str(mesh_path), "mesh_sha256": mesh.sha256, "weights": predictor.weights_id,
-            "encoder": predictor.config.encoder, "dim": 0 if emb.feature is None else int(emb.feature.size), "seconds": round(dt, 3)}
+            "encoder": predictor.config.encoder, "dim": 0 if emb.feature is None else int(emb.feature.shape[-1]),
+            "tta_transforms": len(emb.meta.get("tta", [])) or 1, "seconds": round(dt, 3)}
     if as_json:
         print(json.dumps(info))
     else:
@@ -378,6 +382,7 @@ def predict_cmd(
     up: UpOpt = "y",
     batch_size: Annotated[int, typer.Option(help="Images per forward pass.")] = 32,
     bf16: Bf16Opt = False,
+    tta: TtaOpt = True,
     as_json: JsonOpt = False,
 ):
     """Estimate the object's pose in a photo or a folder of photos."""
@@ -409,7 +414,7 @@ def predict_cmd(
             fixed = _four(bbox, "--bbox")
             box_for = lambda f: (fixed, "given")  # noqa: E731
     intr_for = _intrinsics_option(intrinsics)
-    predictor = _predictor(weights, bf16, batch_size)
+    predictor = _predictor(weights, bf16, batch_size, tta)
     t0 = time.perf_counter()
     if is_embedding_path(shape):
         emb = load_embedding(shape)
@@ -541,6 +546,7 @@ def eval_bop_cmd(
                                                "another object's mesh: what the 3D model adds.")] = False,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Folder for report.json, report.md and the plots.")] = None,
     bf16: Bf16Opt = False,
+    tta: TtaOpt = True,
     as_json: JsonOpt = False,
 ):
     """Accuracy on a BOP-format dataset (real photos, ground-truth poses): Acc_pi/6, MedErr, ADD(-S)-0.1d."""
@@ -557,8 +563,8 @@ def eval_bop_cmd(
             raise PfsError(f"--objects {objects!r}: expected comma-separated integers") from None
     if not 0.0 <= min_visib <= 1.0:
         raise PfsError(f"--min-visib {min_visib}: must be in [0, 1]")
-    predictor = _predictor(weights, bf16)
-    extra = {"baseline": _predictor(baseline_weights, bf16)} if baseline_weights else None
+    predictor = _predictor(weights, bf16, tta=tta)
+    extra = {"baseline": _predictor(baseline_weights, bf16, tta=tta)} if baseline_weights else None
     console = _console()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=console, transient=True, disable=not sys.stderr.isatty()) as bar:
@@ -702,7 +708,7 @@ def eval_synthetic_cmd(
     random_shape: Annotated[bool, typer.Option("--random-shape", help="Give each sample another mesh's shape.")] = False,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Folder for report.json and report.md.")] = None,
     limit: Annotated[Optional[int], typer.Option(help="Only the first N samples.")] = None,
-    tta: Annotated[bool, typer.Option("--tta", help="Average over 4 shape azimuth shifts x mirror (8 passes).")] = False,
+    tta: TtaOpt = True,
     bf16: Bf16Opt = False,
     as_json: JsonOpt = False,
 ):

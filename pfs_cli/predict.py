@@ -44,7 +44,8 @@ class PoseEstimate:
 class Predictor:
     """Weights loaded once; ``embed_mesh`` then ``predict`` as often as needed."""
 
-    def __init__(self, weights: str | None = None, device: str = "cpu", bf16: bool = False, batch_size: int = 32):
+    def __init__(self, weights: str | None = None, device: str = "cpu", bf16: bool = False, batch_size: int = 32,
+                 tta: bool = True):
         from .weights import load_weights
 
         t0 = time.perf_counter()
@@ -57,6 +58,9 @@ class Predictor:
         self.trained = self.weights_id["kind"] not in ("random init", "smoke")
         self.bf16 = bool(bf16)
         self.batch_size = int(batch_size)
+        # Test-time augmentation (encoder 'mv'): the shape embedded under the azimuth shifts and mirrors of
+        # pfs_cli.model.decode.TTA_TRANSFORMS; predict averages the 8 passes (benchmarks/accuracy.md).
+        self.tta = bool(tta) and self.config.encoder == "mv"
         self._renderer = None
         self.load_seconds = time.perf_counter() - t0
 
@@ -73,9 +77,15 @@ class Predictor:
         """Render the views (or sample points) of a loaded Mesh and encode them once."""
         import torch
 
+        from .model.decode import TTA_TRANSFORMS
+
         cfg = self.config
         feature = None
-        if cfg.encoder == "mv":
+        meta = embedding_meta(mesh, self.weights_id, cfg)
+        if cfg.encoder == "mv" and self.tta:
+            x = self._tta_views(mesh)
+            meta["tta"] = [[s, f] for s, f in TTA_TRANSFORMS]
+        elif cfg.encoder == "mv":
             vps = [Viewpoint(a, e, 0.0) for a, e in zip(cfg.view_azimuths_deg, cfg.view_elevations_deg)]
             views = self.renderer.render_view_list(mesh, vps, cfg.view_size_px, style="grey", tight=True)
             x = torch.from_numpy(views).permute(0, 3, 1, 2).float().div_(255.0).contiguous().unsqueeze(0)
@@ -83,8 +93,26 @@ class Predictor:
             x = torch.from_numpy(mesh.sample_points(cfg.n_points, seed=0).T.copy()).unsqueeze(0)
         if cfg.encoder != "none":
             with torch.inference_mode(), self._autocast():
-                feature = self.model.encode_shape(x.to(self.device)).float()[0].cpu().numpy()
-        return ShapeEmbedding(feature, embedding_meta(mesh, self.weights_id, cfg), mesh=mesh)
+                feature = self.model.encode_shape(x.to(self.device)).float().cpu().numpy()
+            feature = feature if "tta" in meta else feature[0]
+        return ShapeEmbedding(feature, meta, mesh=mesh)
+
+    def _tta_views(self, mesh):
+        """Views [T, V, 3, S, S] of the shape under each TTA transform, selected from one 15 deg grid."""
+        import torch
+
+        from .data.dataset import select_views
+        from .model.decode import TTA_TRANSFORMS
+
+        cfg, step = self.config, 15.0
+        elevations = sorted(set(cfg.view_elevations_deg))
+        azimuths = [k * step for k in range(int(360 / step))]
+        vps = [Viewpoint(a, e, 0.0) for e in elevations for a in azimuths]
+        grid = self.renderer.render_view_list(mesh, vps, cfg.view_size_px, style="grey", tight=True)
+        grid = grid.reshape(len(elevations), len(azimuths), *grid.shape[1:])
+        sets = [select_views(grid, step, elevations, cfg.view_azimuths_deg, cfg.view_elevations_deg,
+                             int(round(s / step)), f) for s, f in TTA_TRANSFORMS]
+        return torch.from_numpy(np.stack(sets)).permute(0, 1, 4, 2, 3).float().div_(255.0).contiguous()
 
     def check_embedding(self, emb: ShapeEmbedding, source: str = "embedding") -> None:
         if emb.weights_sha256 != self.weights_id["sha256"]:
@@ -132,18 +160,28 @@ class Predictor:
         import torch
 
         from .model import decode_viewpoints
+        from .model.decode import average_outputs, untransform_outputs
 
         if len(images) != len(bboxes_xywh):
             raise ValueError("one box per image")
         self.check_embedding(embedding)
-        feat = None
+        feats = [None]
+        transforms = [(0.0, False)]
         if embedding.feature is not None:
-            feat = torch.from_numpy(embedding.feature).to(self.device)
+            f = torch.from_numpy(np.atleast_2d(embedding.feature)).to(self.device)
+            transforms = [tuple(t) for t in embedding.meta.get("tta", [[0.0, False]])]
+            if not self.tta:  # row 0 is always the untransformed shape
+                transforms = transforms[:1]
+            feats = [f[i] for i in range(len(transforms))]
         decoded_all = []
         for s in range(0, len(images), self.batch_size):
             x = self.crops(images[s : s + self.batch_size], bboxes_xywh[s : s + self.batch_size]).to(self.device)
-            with torch.inference_mode(), self._autocast():
-                out = self.model(x, feat)
+            outs = []
+            for (shift_deg, flip), feat in zip(transforms, feats):
+                with torch.inference_mode(), self._autocast():
+                    o = self.model(x.flip(-1) if flip else x, feat)
+                outs.append(untransform_outputs(o, float(shift_deg), bool(flip), self.config))
+            out = average_outputs(outs) if len(outs) > 1 else outs[0]
             decoded_all.append(decode_viewpoints(out, self.config, top_k=top_k))
         R_orig2canon, _, _ = embedding.mesh_frame
         intrinsics = intrinsics if intrinsics is not None else [None] * len(images)

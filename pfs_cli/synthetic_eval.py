@@ -104,7 +104,8 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     ``random_shape``: give every sample the shape of ANOTHER test mesh (a fixed derangement of the
     meshes, seed 0): the gap to the true-shape result is what the shape input adds.
     ``tta``: average over the shape shifts and mirrors of
-    :data:`pfs_cli.model.decode.TTA_TRANSFORMS` (encoder 'mv'; 8 forward passes per sample).
+    :data:`pfs_cli.model.decode.TTA_TRANSFORMS` (8 forward passes per sample; encoder 'mv'
+    only, ignored for the others, and the report's ``tta`` says which was done).
 
     Returns the report dict: ``overall`` {acc_pi6, median_err_deg, n}, ``per_category``
     {cat: {...}}, ``mean_over_categories`` {acc_pi6, median_err_deg}, weights id, test set info.
@@ -142,8 +143,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         shift = int(np.random.default_rng(0).integers(1, len(items)))
         shape_of = {it: items[(k + shift) % len(items)] for k, it in enumerate(items)}
 
-    if tta and mc.encoder != "mv":
-        raise SyntheticTestsetError("test-time augmentation needs encoder 'mv' (views)")
+    tta = bool(tta) and mc.encoder == "mv"  # the shape transforms act on views
     transforms = TTA_TRANSFORMS if tta else ((0.0, False),)
 
     features: dict[tuple, torch.Tensor] = {}  # (mesh, shift, flip) -> shape feature: each encoded once

@@ -212,3 +212,53 @@ def test_wrong_weights_files_are_refused_with_one_line(tmp_path, weights, horse_
         res = subprocess.run([sys.executable, "-m", "pfs_cli", "predict", str(PHOTOS / "horse_00.jpg"), str(horse_path),
                               "--weights", str(path)], capture_output=True, text=True)
         assert res.returncode == 1 and len(res.stderr.strip().splitlines()) == 1 and fragment in res.stderr, res.stderr
+
+
+def test_tta_views_are_the_shifted_and_mirrored_shapes(weights, horse_path):
+    """Transform (0, no mirror) gives exactly the plain views; (0, mirror) gives, for the view at
+    azimuth a, the render at -a mirrored; (15, no mirror) the render at a - 15 (real renders)."""
+    from pfs_cli.mesh import load_mesh
+    from pfs_cli.model.decode import TTA_TRANSFORMS
+    from pfs_cli.pose import Viewpoint
+    from pfs_cli.predict import Predictor
+
+    p = Predictor(weights["a"])
+    mesh = load_mesh(horse_path)
+    cfg = p.config
+    x = p._tta_views(mesh)
+    assert x.shape == (len(TTA_TRANSFORMS), 12, 3, 32, 32)
+    to_u8 = lambda t: (t.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)  # noqa: E731
+    plain = p.renderer.render_view_list(mesh, [Viewpoint(a, e, 0) for a, e in zip(cfg.view_azimuths_deg,
+                                                                                  cfg.view_elevations_deg)], 32)
+    assert all(np.array_equal(to_u8(x[0, v]), plain[v]) for v in range(12))
+    mirror = TTA_TRANSFORMS.index((0.0, True))
+    shift = TTA_TRANSFORMS.index((15.0, False))
+    for v in (1, 8):  # azimuths 60 (elevation 0) and 120 (elevation 30)
+        a, e = cfg.view_azimuths_deg[v], cfg.view_elevations_deg[v]
+        at_minus_a = p.renderer.render_view_list(mesh, [Viewpoint(-a, e, 0)], 32)[0]
+        assert np.array_equal(to_u8(x[mirror, v]), at_minus_a[:, ::-1])
+        at_a_minus_15 = p.renderer.render_view_list(mesh, [Viewpoint(a - 15, e, 0)], 32)[0]
+        assert np.array_equal(to_u8(x[shift, v]), at_a_minus_15)
+
+
+def test_tta_embedding_holds_eight_rows_and_no_tta_uses_the_first(tmp_path, weights, horse_path):
+    emb = tmp_path / "horse.npz"
+    res = run("embed-shape", horse_path, "--out", emb, "--weights", weights["a"], "--json")
+    info = json.loads(res.stdout)
+    assert info["tta_transforms"] == 8 and info["dim"] == 12 * 256
+    plain = tmp_path / "plain.npz"
+    assert json.loads(run("embed-shape", horse_path, "--out", plain, "--weights", weights["a"], "--no-tta",
+                          "--json").stdout)["tta_transforms"] == 1
+    from pfs_cli.embedding import load_embedding
+
+    e8, e1 = load_embedding(emb), load_embedding(plain)
+    assert e8.feature.shape == (8, 12 * 256) and e1.feature.shape == (12 * 256,)
+    assert np.allclose(e8.feature[0], e1.feature, atol=1e-5)
+    photo = PHOTOS / "horse_01.jpg"
+    no_tta = json.loads(run("predict", photo, emb, "--weights", weights["a"], "--json", "--no-tta").stdout)
+    from_plain = json.loads(run("predict", photo, plain, "--weights", weights["a"], "--json").stdout)
+    assert no_tta["viewpoint"] == pytest.approx(from_plain["viewpoint"], abs=1e-3)
+    with_tta = json.loads(run("predict", photo, emb, "--weights", weights["a"], "--json").stdout)
+    direct = json.loads(run("predict", photo, horse_path, "--weights", weights["a"], "--json").stdout)
+    assert with_tta["viewpoint"] == pytest.approx(direct["viewpoint"], abs=1e-3)
+    jsonschema.validate(with_tta, SCHEMA)

@@ -142,7 +142,7 @@ def test_bad_cache_is_one_clear_error(tmp_path):
 def test_synthetic_testset_and_report(tmp_path):
     from pfs_cli.data.procedural import write_shape
     from pfs_cli.model import ModelConfig, PoseNet
-    from pfs_cli.synthetic_eval import SyntheticTestsetError, build_synthetic_testset, evaluate_synthetic
+    from pfs_cli.synthetic_eval import build_synthetic_testset, evaluate_synthetic
 
     entries = [MeshEntry(f"procedural-{s}", "procedural", f"seed {s}", str(write_shape(s, tmp_path / "shapes")), "z",
                          "CC0", cat, "novel") for s, cat in ((10, "a"), (11, "b"), (12, "train-only"))]
@@ -162,9 +162,8 @@ def test_synthetic_testset_and_report(tmp_path):
         if enc == "mv":  # test-time augmentation: 8 shape shifts / mirrors, averaged
             rep_tta = evaluate_synthetic(model, tmp_path / "ts", tta=True)
             assert rep_tta["tta"] and not rep["tta"] and rep_tta["overall"]["n"] == 6
-        elif enc == "pc":
-            with pytest.raises(SyntheticTestsetError, match="encoder 'mv'"):
-                evaluate_synthetic(model, tmp_path / "ts", tta=True)
+        else:  # the transforms act on views: ignored, and the report says so
+            assert not evaluate_synthetic(model, tmp_path / "ts", tta=True, limit=2)["tta"]
     assert again.shape == (6, 64, 64, 3)
 
 
