@@ -30,7 +30,7 @@ def main(out_dir: str) -> None:
     RES.mkdir(parents=True, exist_ok=True)
     for name in ("synthetic-mv.json", "synthetic-mv-random-shape.json", "synthetic-mv-bf16.json",
                  "synthetic-baseline.json", "lmo-dev.json", "lmo-dev-main-only.json", "lmo-time.txt",
-                 "lmo-time-main-only.txt"):
+                 "lmo-time-main-only.txt", "synthetic-mv-no-tta.json", "lmo-dev-no-tta.json", "lmo-time-no-tta.txt"):
         shutil.copy(src / name, RES / name)
     if (src / "synthetic-pc.json").exists():  # optional: the point-cloud model (PC=weights of run_accuracy.sh)
         shutil.copy(src / "synthetic-pc.json", RES / "synthetic-pc.json")
@@ -41,20 +41,27 @@ def main(out_dir: str) -> None:
         shutil.copy(src / f"horse_{i:02d}.json", RES / f"horse_{i:02d}.json")
 
     syn = {k: json.loads((RES / f"synthetic-{k}.json").read_text())
-           for k in ("mv", "mv-random-shape", "mv-bf16", "baseline", "pc") if (RES / f"synthetic-{k}.json").exists()}
+           for k in ("mv", "mv-no-tta", "mv-random-shape", "mv-bf16", "baseline", "pc")
+           if (RES / f"synthetic-{k}.json").exists()}
     lmo = json.loads((RES / "lmo-dev.json").read_text())
     lmo_main = json.loads((RES / "lmo-dev-main-only.json").read_text())
     t_all = (RES / "lmo-time.txt").read_text().strip()
     t_main = (RES / "lmo-time-main-only.txt").read_text().strip()
+    lmo_no_tta = json.loads((RES / "lmo-dev-no-tta.json").read_text())
+    t_no_tta = (RES / "lmo-time-no-tta.txt").read_text().strip()
     w = syn["mv"]["weights"]
     cats = list(syn["mv"]["per_category"])
 
     L = ["# Accuracy", "",
          "Produced by `bash benchmarks/run_accuracy.sh WEIGHTS BASELINE TESTSET LMO OUT` and",
          "`python benchmarks/make_accuracy_md.py OUT` (this file and `results/accuracy/` are written by",
-         "the second). Weights: `%s` (sha256 `%s`), trained by `pfs train --config benchmarks/train_configs/match_pretrain.json`"
-         " then `pfs train --config benchmarks/train_configs/mv_default.json`;" % (w["name"], str(w["sha256"])[:16]),
-         "Baseline: `benchmarks/train_configs/baseline.json`. Budgets and what was tried: [trials.md](trials.md).", "",
+         "the second). Weights: `%s` (sha256 `%s`), trained by `pfs train --config` with, in turn,"
+         " `benchmarks/train_configs/match_pretrain.json`, `mv_default.json` and `mv_effnet.json`"
+         " (each starts from the one before);" % (w["name"], str(w["sha256"])[:16]),
+         "Baseline: `benchmarks/train_configs/baseline.json`. Budgets and what was tried: [trials.md](trials.md).",
+         "Test-time augmentation (`--tta`, the default of `pfs predict` and `pfs eval`: 8 passes over the shape "
+         "azimuth shifts 0/15/30/45 deg, with and without a mirror, averaged) is on unless a row says otherwise; "
+         "it does not apply to the Baseline and PC models.", "",
          "## Novel objects, synthetic (`pfs eval synthetic`)", "",
          f"{syn['mv']['testset']['n_samples']} samples of {syn['mv']['testset']['n_meshes']} held-out meshes "
          f"(seed {syn['mv']['testset']['seed']}; Sweet Home 3D Vehicles and Characters held out whole, held-out "
@@ -62,6 +69,7 @@ def main(out_dir: str) -> None:
          "| method | " + " | ".join(cats) + " | mean over categories | all samples |",
          "|---|" + "---|" * (len(cats) + 2)]
     rows = [("Baseline (no shape)", "baseline"), ("Ours (PC)", "pc"), ("Ours (MV)", "mv"),
+            ("Ours (MV), no test-time augmentation", "mv-no-tta"),
             ("Ours (MV), random shape", "mv-random-shape"), ("Ours (MV), bf16 autocast", "mv-bf16")]
     readme_rows = ["| method | Acc_pi/6 (%) | MedErr (deg) |", "|---|---|---|"]
     for label, k in rows:
@@ -105,7 +113,9 @@ def main(out_dir: str) -> None:
           "this one is estimated from the box.", "",
           f"Time of the whole lmo-dev run on this machine: {t_all} with both baselines and the report "
           f"(the baselines run the predictor again), {t_main} for the model alone (target: under 2 minutes); "
-          f"that run alone gave the same Acc_pi/6 {f(lmo_main['acc_pi6'])}% and ADD(-S)-0.1d {f(lmo_main['add_01d'])}%.", "",
+          f"that run alone gave the same Acc_pi/6 {f(lmo_main['acc_pi6'])}% and ADD(-S)-0.1d {f(lmo_main['add_01d'])}%. "
+          f"Without test-time augmentation (`--no-tta`): Acc_pi/6 {f(lmo_no_tta['acc_pi6'])}%, MedErr "
+          f"{f(lmo_no_tta['median_err_deg'])} deg, ADD(-S)-0.1d {f(lmo_no_tta['add_01d'])}%, in {t_no_tta}.", "",
           "## The shipped samples", "",
           "`pfs predict samples/photos/horse_NN.jpg samples/horse.obj --bbox <ground-truth box>` with the default "
           "weights, rotation error against the ground truth in the photo's JSON:", "",

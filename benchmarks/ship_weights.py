@@ -46,8 +46,10 @@ def main(argv=None) -> int:
     metrics = dict(src_manifest.get("metrics") or {})
     syn = {"testset": f"{mv['testset']['n_meshes']} held-out meshes, {mv['testset']['n_samples']} samples, "
                       f"seed {mv['testset']['seed']} (pfs data build-testset)",
-           "acc_pi6": mv["overall"]["acc_pi6"], "median_err_deg": mv["overall"]["median_err_deg"]}
-    for key, name in (("random_shape", "mv-random-shape"), ("baseline", "baseline"), ("pc", "pc")):
+           "acc_pi6": mv["overall"]["acc_pi6"], "median_err_deg": mv["overall"]["median_err_deg"],
+           "tta": bool(mv.get("tta", False))}
+    for key, name in (("no_tta", "mv-no-tta"), ("random_shape", "mv-random-shape"), ("baseline", "baseline"),
+                      ("pc", "pc")):
         r = _overall(name)
         if r is not None:
             syn[f"{key}_acc_pi6"] = r["overall"]["acc_pi6"]
@@ -55,7 +57,8 @@ def main(argv=None) -> int:
     metrics["synthetic_novel"] = syn
     metrics["lmo_dev"] = {"objects": [1, 6, 8, 10], "min_visib": 0.8, "box": "gt_visib",
                           "n_instances": lmo["n_instances"], "acc_pi6": lmo["acc_pi6"],
-                          "median_err_deg": lmo["median_err_deg"], "add_01d": lmo["add_01d"]}
+                          "median_err_deg": lmo["median_err_deg"], "add_01d": lmo["add_01d"],
+                          "tta": lmo.get("tta")}
     if a.note:
         metrics["note"] = a.note
     name = src_manifest["name"]
