@@ -179,10 +179,12 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
             if mc.image_size_px != imgs.shape[-1]:
                 imgs = torch.nn.functional.interpolate(imgs, size=(mc.image_size_px,) * 2, mode="bilinear",
                                                        antialias=True, align_corners=False)
-            outs = []
+            outs, query = [], {}
             for shift_deg, flip in transforms:
                 with autocast_context(device, bf16):
-                    o = model(imgs.flip(-1) if flip else imgs, shape_input(idx, shift_deg, flip))
+                    if flip not in query:  # the image side once per mirror state
+                        query[flip] = model.encode_query(imgs.flip(-1) if flip else imgs)
+                    o = model.forward_encoded(query[flip], shape_input(idx, shift_deg, flip))
                 outs.append(untransform_outputs(o, shift_deg, flip, mc))
             out = average_outputs(outs) if len(outs) > 1 else outs[0]
             dec = decode_viewpoints(out, mc, top_k=1)

@@ -325,13 +325,25 @@ class PoseNet(nn.Module):
         """
         if shape is not None:
             shape_feature = self.encode_shape(shape)
-        image_feature = self.encode_image(images)
+        return self.forward_encoded(self.encode_query(images), shape_feature)
+
+    def encode_query(self, images: Tensor) -> dict[str, Tensor | None]:
+        """The image side of :meth:`forward`, computed once per image batch: ``{"image": [B, img_feature_dim],
+        "match": the query's match feature or None}`` (test-time augmentation reuses it for every shape)."""
+        match = None
+        if self.config.encoder != "none" and self.config.fusion == "match":
+            match = self._match_query_feature(images)
+        return {"image": self.encode_image(images), "match": match}
+
+    def forward_encoded(self, query: dict[str, Tensor | None], shape_feature: Tensor | None) -> dict[str, Tensor]:
+        """Head outputs from :meth:`encode_query`'s result and a shape feature (see :meth:`forward`)."""
+        image_feature = query["image"]
         parts = [image_feature]
         if self.config.encoder != "none":
             shape_feature = self._broadcast_shape_feature(shape_feature, image_feature.shape[0])
             parts.insert(0, shape_feature[:, : self.config.concat_shape_dim])  # shape FIRST, as in the original
             if self.config.fusion == "match":
-                match_logits = self.match_scores(images, shape_feature)
+                match_logits = self._match_logits(query["match"], shape_feature)
                 parts.append(match_logits)
         x = self.compress(torch.cat([p.to(image_feature.dtype) for p in parts], dim=1))
         out: dict[str, Tensor] = {}
@@ -370,16 +382,23 @@ class PoseNet(nn.Module):
         Both through ``render_encoder`` (match_encoder 'views') or through ``match_encoder``
         (spatial features, compared after removing their mean over the views).
         """
+        return self._match_logits(self._match_query_feature(images), shape_feature)
+
+    def _match_query_feature(self, images: Tensor) -> Tensor:
         cfg = self.config
         if cfg.match_encoder == "effnet_lite0":
-            query_feature = self.match_encoder(images)
+            return self.match_encoder(images)
+        query = F.interpolate(images, size=(cfg.view_size_px, cfg.view_size_px), mode="bilinear",
+                              align_corners=False, antialias=True)
+        return self.shape_encoder.render_encoder(normalise_images(query, cfg.view_norm))
+
+    def _match_logits(self, query_feature: Tensor, shape_feature: Tensor) -> Tensor:
+        cfg = self.config
+        if cfg.match_encoder == "effnet_lite0":
             view_features = shape_feature[:, cfg.concat_shape_dim:].reshape(
                 shape_feature.shape[0], cfg.n_views, cfg.match_feature_dim)
             cos = F.cosine_similarity(query_feature.unsqueeze(1).to(view_features.dtype), view_features, dim=2)
             return (cos - cos.mean(1, keepdim=True)) * self.match_encoder.log_scale.exp()
-        query = F.interpolate(images, size=(cfg.view_size_px, cfg.view_size_px), mode="bilinear",
-                              align_corners=False, antialias=True)
-        query_feature = self.shape_encoder.render_encoder(normalise_images(query, cfg.view_norm))
         view_features = shape_feature.reshape(shape_feature.shape[0], cfg.n_views, cfg.view_feature_dim)
         cos = F.cosine_similarity(query_feature.unsqueeze(1).to(view_features.dtype), view_features, dim=2)
         return cos * self.match_log_scale.exp()
