@@ -1,10 +1,13 @@
 """Speed benchmarks of the CLI (issues 2 and 3). Writes benchmarks/results/speed.json.
 
-    .venv/bin/python benchmarks/bench_speed.py [--repeats 5] [--quick]
+    .venv/bin/python benchmarks/bench_speed.py [--repeats 5] [--images 200]
+    .venv/bin/python benchmarks/bench_speed.py --shipped [--repeats 3] [--images 100]
 
 Every number is the median of ``--repeats`` runs of a fresh process (wall clock, this
 machine, whatever else runs on it: the load average is recorded). Weights are random
 init at the CPU-default and the paper's sizes: speed does not depend on the values.
+``--shipped`` times the shipped default weights instead, with and without test-time
+augmentation, and writes benchmarks/results/speed-shipped.json.
 """
 
 from __future__ import annotations
@@ -91,10 +94,33 @@ def forward_gflops(config) -> float:
     return fc.get_total_flops() / 1e9
 
 
+def time_predictor(args, n, tmp, w, tta, config, photo, horse, mesh, folder, one) -> dict:
+    """Cold predict, embed-shape of the 100k-face mesh and warm folder rates of one weights file."""
+    r = {"gflops_per_image": round(forward_gflops(config), 3)}
+    r["cold_predict_with_overlay"] = median_of(
+        PFS + ["predict", str(photo), str(horse), "--weights", str(w), tta, "--overlay-dir", str(tmp / "ov"),
+               "--out", str(tmp / "p.json")], n)
+    es = ["embed-shape", str(mesh), "--out", str(tmp / "e.npz"), "--weights", str(w), tta]
+    r["embed_shape_100k"] = median_of(PFS + es, n)
+    r["embed_shape_100k_inprocess"] = median_inprocess(es, n)
+    emb = tmp / "horse.npz"
+    timed(PFS + ["embed-shape", str(horse), "--out", str(emb), "--weights", str(w), tta])
+    for prec in ("--fp32", "--bf16"):
+        base = PFS + ["predict", "--weights", str(w), prec, tta]
+        t_one = median_of(base + [str(one), str(emb), "--out", str(tmp / "o.jsonl")], n)
+        t_all = median_of(base + [str(folder), str(emb), "--out", str(tmp / "a.jsonl")], max(1, n // 2))
+        warm = (t_all["median_s"] - t_one["median_s"]) / (args.images - 1)
+        r[f"folder{prec}"] = {"one_image_s": t_one, f"{args.images}_images_s": t_all, "warm_images_per_s": round(1 / warm, 1)}
+    r["peak_rss_mb_predict_folder"] = peak_rss_mb(PFS + ["predict", str(folder), str(emb), "--weights", str(w), tta,
+                                                         "--out", str(tmp / "m.jsonl")])
+    return r
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--images", type=int, default=200)
+    ap.add_argument("--shipped", action="store_true", help="time the shipped default weights, TTA on and off")
     args = ap.parse_args()
     n = args.repeats
     from pfs_cli.model import ModelConfig
@@ -103,8 +129,15 @@ def main() -> None:
     out: dict = {"machine": f"{os.cpu_count()} cores", "load_average_at_start": os.getloadavg(), "repeats": n}
     tmp = Path(tempfile.mkdtemp(prefix="pfs-bench-"))
     try:
-        configs = {"cpu-default": ModelConfig.cpu_default(), "paper-224": ModelConfig.paper()}
-        weights = {k: make_random_weights(tmp / f"{k}.pt", c, name=k) for k, c in configs.items()}
+        if args.shipped:
+            from pfs_cli.weights import DEFAULT_WEIGHTS_NAME, load_weights
+
+            configs = {"shipped": load_weights(DEFAULT_WEIGHTS_NAME).config}
+            weights = {"shipped": DEFAULT_WEIGHTS_NAME}
+            out["weights"] = load_weights(DEFAULT_WEIGHTS_NAME).id.as_dict()
+        else:
+            configs = {"cpu-default": ModelConfig.cpu_default(), "paper-224": ModelConfig.paper()}
+            weights = {k: make_random_weights(tmp / f"{k}.pt", c, name=k) for k, c in configs.items()}
         startup = python_startup(n)
         out["python_startup_s"] = startup
         out["help"] = median_of(PFS + ["--help"], n)
@@ -122,26 +155,13 @@ def main() -> None:
         one.mkdir()
         shutil.copy(photo, one / "img.jpg")
         for name, w in weights.items():
-            r = {}
-            r["gflops_per_image"] = round(forward_gflops(configs[name]), 3)
-            r["cold_predict_with_overlay"] = median_of(
-                PFS + ["predict", str(photo), str(horse), "--weights", str(w), "--overlay-dir", str(tmp / "ov"), "--out", str(tmp / "p.json")], n)
-            es = ["embed-shape", str(mesh), "--out", str(tmp / "e.npz"), "--weights", str(w)]
-            r["embed_shape_100k"] = median_of(PFS + es, n)
-            r["embed_shape_100k_inprocess"] = median_inprocess(es, n)
-            emb = tmp / f"horse-{name}.npz"
-            timed(PFS + ["embed-shape", str(horse), "--out", str(emb), "--weights", str(w)])
-            for prec in ("--fp32", "--bf16"):
-                t_one = median_of(PFS + ["predict", str(one), str(emb), "--weights", str(w), prec, "--out", str(tmp / "o.jsonl")], n)
-                t_all = median_of(PFS + ["predict", str(folder), str(emb), "--weights", str(w), prec, "--out", str(tmp / "a.jsonl")], max(1, n // 2))
-                warm = (t_all["median_s"] - t_one["median_s"]) / (args.images - 1)
-                r[f"folder{prec}"] = {"one_image_s": t_one, f"{args.images}_images_s": t_all, "warm_images_per_s": round(1 / warm, 1)}
-            r["peak_rss_mb_predict_folder"] = peak_rss_mb(PFS + ["predict", str(folder), str(emb), "--weights", str(w), "--out", str(tmp / "m.jsonl")])
-            out[name] = r
+            for tta in (("--tta", "--no-tta") if args.shipped else ("--tta",)):
+                key = f"{name}{'' if tta == '--tta' else '-no-tta'}"
+                out[key] = time_predictor(args, n, tmp, w, tta, configs[name], photo, horse, mesh, folder, one)
         out["load_average_at_end"] = os.getloadavg()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    dest = ROOT / "benchmarks" / "results" / "speed.json"
+    dest = ROOT / "benchmarks" / "results" / ("speed-shipped.json" if args.shipped else "speed.json")
     dest.parent.mkdir(parents=True, exist_ok=True)
     dest.write_text(json.dumps(out, indent=2) + "\n")
     print(json.dumps(out, indent=2))
