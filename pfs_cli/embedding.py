@@ -1,7 +1,9 @@
 """Shape embeddings: encode a mesh once, predict many times (``pfs embed-shape``).
 
 An embedding file is a NumPy ``.npz`` read with ``allow_pickle=False`` (no code runs on
-load) holding ``feature`` (float32, the shape encoder's output) and ``meta`` (UTF-8 JSON):
+load) holding ``feature`` (float32, the shape encoder's output: ``(D,)``, or ``(T, D)`` with one row
+per test-time-augmentation transform listed in ``meta["tta"]``, row 0 the untransformed shape) and
+``meta`` (UTF-8 JSON):
 the mesh's sha256, path, up axis and normalisation (so poses can be reported in the
 mesh file's frame without the mesh), the weights' name and sha256, the encoder and the
 view layout. ``predict`` refuses an embedding made with other weights.
@@ -28,7 +30,7 @@ class EmbeddingError(PfsError):
 
 @dataclass
 class ShapeEmbedding:
-    feature: np.ndarray | None  # (D,) float32; None for the shape-less encoder
+    feature: np.ndarray | None  # (D,) or (T, D) with meta["tta"] float32; None for the shape-less encoder
     meta: dict
     mesh: object | None = field(default=None, repr=False)  # the Mesh, when made in this process or reloaded
 
