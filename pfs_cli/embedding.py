@@ -89,6 +89,10 @@ def load_embedding(path: str | os.PathLike) -> ShapeEmbedding:
         raise EmbeddingError(f"{path}: not a pfs embedding file ({type(e).__name__}); make one with `pfs embed-shape`") from None
     if not isinstance(meta, dict) or meta.get("format") != EMBEDDING_FORMAT:
         raise EmbeddingError(f"{path}: not a {EMBEDDING_FORMAT} file; make one with `pfs embed-shape`")
+    rows = len(meta.get("tta") or [])
+    if feature.size and (feature.ndim != (2 if rows else 1) or (rows and feature.shape[0] != rows)):
+        raise EmbeddingError(f"{path}: its feature has shape {list(feature.shape)}, which does not fit its "
+                             f"{rows or 'no'} test-time transforms; re-run `pfs embed-shape`")
     return ShapeEmbedding(None if feature.size == 0 else feature, meta)
 
 

@@ -160,7 +160,6 @@ class Predictor:
         import torch
 
         from .model import decode_viewpoints
-        from .model.decode import average_outputs, untransform_outputs
 
         if len(images) != len(bboxes_xywh):
             raise ValueError("one box per image")
@@ -176,14 +175,8 @@ class Predictor:
         decoded_all = []
         for s in range(0, len(images), self.batch_size):
             x = self.crops(images[s : s + self.batch_size], bboxes_xywh[s : s + self.batch_size]).to(self.device)
-            outs, query = [], {}
-            for (shift_deg, flip), feat in zip(transforms, feats):
-                with torch.inference_mode(), self._autocast():
-                    if bool(flip) not in query:  # the image side once per mirror state, reused for every shift
-                        query[bool(flip)] = self.model.encode_query(x.flip(-1) if flip else x)
-                    o = self.model.forward_encoded(query[bool(flip)], feat)
-                outs.append(untransform_outputs(o, float(shift_deg), bool(flip), self.config))
-            out = average_outputs(outs) if len(outs) > 1 else outs[0]
+            with torch.inference_mode(), self._autocast():
+                out = self.model.forward_tta(x, feats, transforms)
             decoded_all.append(decode_viewpoints(out, self.config, top_k=top_k))
         R_orig2canon, _, _ = embedding.mesh_frame
         intrinsics = intrinsics if intrinsics is not None else [None] * len(images)

@@ -114,7 +114,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
 
     from pfs_cli.evaluate import acc_pi6, median_error
     from pfs_cli.model import PoseNet, autocast_context, decode_viewpoints
-    from pfs_cli.model.decode import TTA_TRANSFORMS, average_outputs, untransform_outputs
+    from pfs_cli.model.decode import TTA_TRANSFORMS
     from pfs_cli.pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
 
     from .data.cache import load_cache_config
@@ -179,14 +179,8 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
             if mc.image_size_px != imgs.shape[-1]:
                 imgs = torch.nn.functional.interpolate(imgs, size=(mc.image_size_px,) * 2, mode="bilinear",
                                                        antialias=True, align_corners=False)
-            outs, query = [], {}
-            for shift_deg, flip in transforms:
-                with autocast_context(device, bf16):
-                    if flip not in query:  # the image side once per mirror state
-                        query[flip] = model.encode_query(imgs.flip(-1) if flip else imgs)
-                    o = model.forward_encoded(query[flip], shape_input(idx, shift_deg, flip))
-                outs.append(untransform_outputs(o, shift_deg, flip, mc))
-            out = average_outputs(outs) if len(outs) > 1 else outs[0]
+            with autocast_context(device, bf16):
+                out = model.forward_tta(imgs, [shape_input(idx, sh, fl) for sh, fl in transforms], transforms)
             dec = decode_viewpoints(out, mc, top_k=1)
             for pred, gt in zip(dec.angles_deg, ts["angles_deg"][idx]):
                 errs.append(geodesic_error_deg(viewpoint_to_rotation(Viewpoint(*pred)),

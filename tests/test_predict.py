@@ -262,3 +262,9 @@ def test_tta_embedding_holds_eight_rows_and_no_tta_uses_the_first(tmp_path, weig
     direct = json.loads(run("predict", photo, horse_path, "--weights", weights["a"], "--json").stdout)
     assert with_tta["viewpoint"] == pytest.approx(direct["viewpoint"], abs=1e-3)
     jsonschema.validate(with_tta, SCHEMA)
+    from pfs_cli.embedding import save_embedding
+
+    e8.feature = e8.feature[:3]  # rows that do not fit the 8 recorded transforms: one clear line
+    bad = save_embedding(e8, tmp_path / "bad.npz")
+    res = run("predict", photo, bad, "--weights", weights["a"])
+    assert res.exit_code == 1 and "test-time transforms" in res.output and "Traceback" not in res.output

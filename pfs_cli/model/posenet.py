@@ -358,6 +358,24 @@ class PoseNet(nn.Module):
             out["match_logits"] = match_logits  # [B, V]: for the auxiliary nearest-view loss in training
         return out
 
+    def forward_tta(self, images: Tensor, shape_features: list, transforms) -> dict[str, Tensor]:
+        """Head outputs averaged over test-time transforms, in the original frame.
+
+        ``transforms``: ``(shift_deg, flip)`` pairs (:data:`pfs_cli.model.decode.TTA_TRANSFORMS`);
+        ``shape_features[k]``: the shape feature of the shape under transform k (None for encoder
+        'none'). The image side runs once per mirror state; one transform is a plain forward.
+        """
+        from .decode import average_outputs, untransform_outputs
+
+        outs, query = [], {}
+        for (shift_deg, flip), feature in zip(transforms, shape_features, strict=True):
+            flip = bool(flip)
+            if flip not in query:
+                query[flip] = self.encode_query(images.flip(-1) if flip else images)
+            out = self.forward_encoded(query[flip], feature)
+            outs.append(untransform_outputs(out, float(shift_deg), flip, self.config))
+        return average_outputs(outs) if len(outs) > 1 else outs[0]
+
     def forward_full(self, images: Tensor, shape: Tensor | None) -> dict[str, Tensor]:
         """Convenience: encode the shape (views / points / None) and run :meth:`forward`."""
         return self(images, shape=shape)
