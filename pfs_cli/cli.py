@@ -651,6 +651,16 @@ def data_build_corpora_cmd(
         _console().print(f"{name}: {p}")
 
 
+def _parse_elevations(text: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise typer.BadParameter(f"--view-elevations {text!r}: give degrees separated by commas, e.g. 0,30") from None
+    if not vals or any(not -90.0 < v < 90.0 for v in vals) or len(set(vals)) != len(vals):
+        raise typer.BadParameter(f"--view-elevations {text!r}: distinct elevations strictly between -90 and 90 deg")
+    return vals
+
+
 @data_app.command("build-cache")
 @boundary
 def data_build_cache_cmd(
@@ -661,13 +671,24 @@ def data_build_cache_cmd(
     view_az_step: Annotated[float, typer.Option("--view-az-step", help="Azimuth step of the view grid, deg (divides 60).")] = 15.0,
     view_size: Annotated[int, typer.Option("--view-size", help="Grid view side, px (the model's view size).")] = 64,
     queries: Annotated[int, typer.Option(help="Query renders per mesh.")] = 16,
+    view_elevations: Annotated[Optional[str], typer.Option(
+        "--view-elevations", help="Elevations of the view grid, deg, comma-separated; write "
+        "--view-elevations=-30,0,30,60 for a negative first one (default 0,30; with --wide -30,0,30,60).")] = None,
+    wide: Annotated[bool, typer.Option("--wide", help="Query viewpoints spread to top-down and tilted photos, "
+                                       "views at four elevations (CacheConfig.wide; the shipped model's cache).")] = False,
     limit: Annotated[Optional[int], typer.Option(help="At most this many meshes.")] = None,
     retry_failed: Annotated[bool, typer.Option("--retry-failed", help="Try the meshes that failed before again.")] = False,
 ):
     """Render the sample cache: per mesh a grid of grey views and many random query renders."""
     from .data.cache import CacheConfig, build_cache
 
-    cfg = CacheConfig(view_size_px=view_size, view_az_step_deg=view_az_step, n_queries=queries)
+    kw = dict(view_size_px=view_size, view_az_step_deg=view_az_step, n_queries=queries)
+    if view_elevations is not None:
+        kw["view_elevations_deg"] = _parse_elevations(view_elevations)
+    try:
+        cfg = CacheConfig.wide(**kw) if wide else CacheConfig(**kw)
+    except ValueError as e:
+        raise typer.BadParameter(str(e)) from None
     rep = build_cache([str(m) for m in manifests], out, config=cfg, workers=workers, splits=tuple(splits.split(",")),
                       limit=limit, retry_failed=retry_failed)
     d = rep.to_dict()
@@ -677,6 +698,22 @@ def data_build_cache_cmd(
         print(f"failed: {f['id']}: {f['reason']}", file=sys.stderr)
     if d["failed"]:
         raise typer.Exit(1)  # the others are in the cache; --retry-failed tries these again
+
+
+@data_app.command("rerender-views")
+@boundary
+def data_rerender_views_cmd(
+    cache: Annotated[Path, typer.Argument(help="A built cache folder (e.g. a test set's <dir>/cache).")],
+    manifests: Annotated[list[Path], typer.Option("--manifest", help="The manifests it was built from (repeatable).")],
+    view_elevations: Annotated[str, typer.Option("--view-elevations", help="New grid elevations, deg, comma-separated "
+                                                 "(--view-elevations=-30,0,30,60).")],
+):
+    """Re-render only the view grid of a cache at other elevations; its query renders stay as they are."""
+    from .data.cache import rerender_view_grid
+
+    rep = rerender_view_grid(cache, [str(m) for m in manifests], _parse_elevations(view_elevations))
+    _console().print(f"{rep['rerendered']} meshes re-rendered at elevations {rep['view_elevations_deg']} "
+                     f"in {rep['seconds']:.0f} s")
 
 
 @data_app.command("build-testset")
@@ -691,13 +728,16 @@ def data_build_testset_cmd(
     workers: Annotated[int, typer.Option()] = 2,
     view_size: Annotated[int, typer.Option("--view-size", help="View side, px (the model's view size).")] = 64,
     image_size: Annotated[int, typer.Option("--image-size", help="Query crop side, px (the model's image size).")] = 128,
+    view_elevations: Annotated[str, typer.Option("--view-elevations", help="Elevations of the view grid, deg "
+                                                 "(--view-elevations=-30,0,30,60 for the shipped model).")] = "0,30",
 ):
     """Render the fixed-seed synthetic test set (backgrounds and textures not used in training)."""
     from .synthetic_eval import build_synthetic_testset
 
     info = build_synthetic_testset([str(m) for m in manifests], out, queries_per_mesh=queries_per_mesh, seed=seed,
                                    max_meshes=max_meshes, workers=workers, splits=tuple(splits.split(",")),
-                                   view_size_px=view_size, image_size_px=image_size)
+                                   view_size_px=view_size, image_size_px=image_size,
+                                   view_elevations_deg=_parse_elevations(view_elevations))
     _console().print(f"test set: {info.get('n_samples')} samples of {info.get('n_meshes')} meshes in {out}")
 
 

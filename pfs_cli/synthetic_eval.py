@@ -38,7 +38,7 @@ def build_synthetic_testset(manifests, out_dir: str | os.PathLike, queries_per_m
                             samples_per_query: int = 1,
                             image_size_px: int = 128, view_size_px: int = 64, seed: int = 1234,
                             max_meshes: int | None = None, workers: int = 2, splits=("novel",),
-                            progress: bool | None = None) -> dict:
+                            progress: bool | None = None, view_elevations_deg=(0.0, 30.0)) -> dict:
     """Render and compose the fixed synthetic test set from the ``splits`` meshes of ``manifests``."""
     from pfs_cli.model import ModelConfig
 
@@ -54,7 +54,8 @@ def build_synthetic_testset(manifests, out_dir: str | os.PathLike, queries_per_m
         rng = np.random.default_rng(seed)  # a fixed, category-mixed subset
         entries = [entries[i] for i in sorted(rng.permutation(len(entries))[:max_meshes])]
     man = write_manifest(Manifest("synthetic-test", entries, seed=seed), out / "testset_manifest.json")
-    cc = CacheConfig(view_size_px=view_size_px, n_queries=queries_per_mesh, texture_split="test", seed=seed)
+    cc = CacheConfig(view_size_px=view_size_px, n_queries=queries_per_mesh, texture_split="test", seed=seed,
+                     view_elevations_deg=tuple(view_elevations_deg))
     rep = build_cache([man], out / "cache", cc, workers=workers, splits=splits, progress=progress)
     items = cache_items(out / "cache", [man], splits)
     if not items:
@@ -108,7 +109,8 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     only, ignored for the others, and the report's ``tta`` says which was done).
 
     Returns the report dict: ``overall`` {acc_pi6, median_err_deg, n}, ``per_category``
-    {cat: {...}}, ``mean_over_categories`` {acc_pi6, median_err_deg}, weights id, test set info.
+    {cat: {...}}, ``mean_over_categories`` {acc_pi6, median_err_deg}, weights id, test set info,
+    and ``samples``: per sample its mesh, category, true and predicted angles and error.
     """
     import torch
 
@@ -136,6 +138,12 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     if mc.encoder == "mv" and mc.view_size_px != cc.view_size_px:
         raise SyntheticTestsetError(f"the weights want {mc.view_size_px} px views, the test set has {cc.view_size_px}: "
                            f"rebuild it with view_size_px={mc.view_size_px}")
+    missing = sorted(set(mc.view_elevations_deg) - set(cc.view_elevations_deg)) if mc.encoder == "mv" else []
+    if missing:
+        raise SyntheticTestsetError(
+            f"the weights want views at elevations {missing} deg, the test set has {list(cc.view_elevations_deg)}: add "
+            f"them with `pfs data rerender-views {tdir / 'cache'} --manifest {tdir / 'testset_manifest.json'} "
+            f"--view-elevations={','.join(f'{e:g}' for e in sorted(set(cc.view_elevations_deg) | set(missing)))}`")
     n = len(ts["images"]) if not limit else min(limit, len(ts["images"]))
     items = sorted({int(v) for v in ts["item"]})
     shape_of = {it: it for it in items}
@@ -170,7 +178,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
             return None
         return torch.stack([shape_feature(shape_of[int(ts["item"][i])], shift_deg, flip) for i in idx])
 
-    errs = []
+    errs, preds = [], []
     t0 = time.perf_counter()
     with torch.no_grad():
         for s in range(0, n, batch_size):
@@ -183,6 +191,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
                 out = model.forward_tta(imgs, [shape_input(idx, sh, fl) for sh, fl in transforms], transforms)
             dec = decode_viewpoints(out, mc, top_k=1)
             for pred, gt in zip(dec.angles_deg, ts["angles_deg"][idx]):
+                preds.append([float(x) for x in pred])
                 errs.append(geodesic_error_deg(viewpoint_to_rotation(Viewpoint(*pred)),
                                                viewpoint_to_rotation(Viewpoint(*(float(x) for x in gt)))))
     errs = np.asarray(errs)
@@ -202,6 +211,10 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         "mean_over_categories": {"acc_pi6": float(np.mean([v["acc_pi6"] for v in per.values()])),
                                  "median_err_deg": float(np.mean([v["median_err_deg"] for v in per.values()]))},
         "seconds": time.perf_counter() - t0,
+        # One record per sample, in test-set order: what was predicted against the truth (degrees).
+        "samples": [{"index": i, "mesh": str(ts["ids"][int(ts["item"][i])]), "category": str(cats[i]),
+                     "true_deg": [float(x) for x in ts["angles_deg"][i]], "pred_deg": preds[i],
+                     "err_deg": float(errs[i])} for i in range(n)],
     }
     if out_dir is not None:
         write_report(report, out_dir)
@@ -209,9 +222,10 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
 
 
 def write_report(report: dict, out_dir: str | os.PathLike) -> tuple[Path, Path]:
+    from .atomic import write_text_atomic
+
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "report.json").write_text(json.dumps(report, indent=1))
+    write_text_atomic(out / "report.json", json.dumps(report, indent=1))
     lines = [
         "# Synthetic novel-object test set",
         "",
@@ -227,5 +241,5 @@ def write_report(report: dict, out_dir: str | os.PathLike) -> tuple[Path, Path]:
     m, o = report["mean_over_categories"], report["overall"]
     lines.append(f"| **mean over categories** | | **{m['acc_pi6']:.1f}** | **{m['median_err_deg']:.1f}** |")
     lines.append(f"| all samples | {o['n']} | {o['acc_pi6']:.1f} | {o['median_err_deg']:.1f} |")
-    (out / "report.md").write_text("\n".join(lines) + "\n")
+    write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
     return out / "report.json", out / "report.md"

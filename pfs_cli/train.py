@@ -608,6 +608,8 @@ def init_model_from(model, path: str, image_encoder_from_views: bool = False) ->
         raise TrainError(f"init_from {path}: holds no state dict of tensors")
     own = model.state_dict()
     copied = {k: v for k, v in src.items() if k in own and own[k].shape == v.shape}
+    if isinstance(obj, dict) and isinstance(obj.get("config"), str):
+        copied.update(_grow_view_tensors(src, own, _source_model_config(obj["config"], model.config), model.config))
     if image_encoder_from_views:
         pre = "shape_encoder.render_encoder."
         for k, v in list({**own, **copied}.items()):
@@ -619,6 +621,54 @@ def init_model_from(model, path: str, image_encoder_from_views: bool = False) ->
         raise TrainError(f"init_from {path}: no tensor matches this model's names and shapes")
     model.load_state_dict({**own, **copied}, strict=True)
     return {"from": str(p), "copied": len(copied), "of": len(own)}
+
+
+def _source_model_config(config_json: str, target):
+    """The ModelConfig of a run's checkpoint (its TrainConfig JSON), at the target's view size."""
+    try:
+        return TrainConfig.from_dict(json.loads(config_json)).model_config(target.view_size_px)
+    except (TrainError, ValueError, TypeError, KeyError):
+        return None
+
+
+def _grow_view_tensors(src: dict, own: dict, old, new) -> dict:
+    """Tensors of a model with views ``old`` mapped into a model whose views START with them.
+
+    Adding views (say a ring at elevation 60) widens the first fusion layer (``compress.0.weight``:
+    columns [V * F view features | image feature | V match logits]) and the match-skip maps
+    (``match_to_azi/ele.weight``: one column per view). The old columns are copied to their new
+    places; the new views' fusion columns start at zero (with the 'views' matcher and no skip the grown
+    model computes exactly what the old one did; the EfficientNet matcher centres its similarities over
+    all views, so there it is close), and their skip columns start at the Gaussian prior scaled to the
+    old columns' learned size.
+    Returns {} when the view lists are equal or ``old`` is not a prefix of ``new``.
+    """
+    if old is None or new.encoder != "mv" or old.encoder != "mv" or old.view_feature_dim != new.view_feature_dim:
+        return {}
+    old_views = list(zip(old.view_azimuths_deg, old.view_elevations_deg))
+    new_views = list(zip(new.view_azimuths_deg, new.view_elevations_deg))
+    v0, v1 = len(old_views), len(new_views)
+    if v1 <= v0 or new_views[:v0] != old_views:
+        return {}
+    import torch
+
+    out = {}
+    f, img = new.view_feature_dim, new.img_feature_dim
+    w = src.get("compress.0.weight")
+    if w is not None and w.shape[1] == old.fused_dim and own["compress.0.weight"].shape[1] == new.fused_dim:
+        grown = torch.zeros_like(own["compress.0.weight"])
+        grown[:, : v0 * f] = w[:, : v0 * f]
+        grown[:, v1 * f: v1 * f + img] = w[:, v0 * f: v0 * f + img]
+        if old.fusion == "match" and new.fusion == "match":
+            grown[:, v1 * f + img: v1 * f + img + v0] = w[:, v0 * f + img: v0 * f + img + v0]
+        out["compress.0.weight"] = grown
+    for suffix in ("azi", "ele"):
+        k = f"match_to_{suffix}.weight"
+        if k in src and k in own and src[k].shape[1] == v0 and own[k].shape[1] == v1:
+            prior = own[k]  # the freshly initialised Gaussian prior of the new model
+            scale = src[k].norm() / prior[:, :v0].norm().clamp_min(1e-12)
+            out[k] = torch.cat([src[k], prior[:, v0:] * scale], dim=1)
+    return out
 
 
 def view_targets(angles_deg: np.ndarray, view_azimuths_deg, view_elevations_deg, sigma_deg: float = 0.0) -> np.ndarray:

@@ -17,6 +17,7 @@ docs/WEIGHTS.md.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
 import json
@@ -263,11 +264,32 @@ def load_weights(name_or_path: str | os.PathLike | None = None, device: str | to
             )
     config = config_from_manifest(manifest, manifest_path(path))
     state = read_state_dict(path, map_location="cpu")
-    model = PoseNet(config)
+    with _skip_random_init():  # every tensor is overwritten by the strict load below
+        model = PoseNet(config)
     check_state_dict_matches(model, state, path)
     model.load_state_dict(state, strict=True)
     model.eval().to(device)
     return LoadedWeights(model=model, config=config, manifest=manifest, path=path)
+
+
+@contextlib.contextmanager
+def _skip_random_init():
+    """Make the ``torch.nn.init`` fillers no-ops while a model is built for loading.
+
+    Its random initialisation is thrown away by the strict state-dict load that follows; skipping it
+    cuts building the shipped model from about 0.25 s to 0.02 s on this CPU (a cold predict pays it).
+    """
+    from torch import nn
+
+    names = [n for n in dir(nn.init) if n.endswith("_") and not n.startswith("_")]
+    saved = {n: getattr(nn.init, n) for n in names}
+    try:
+        for n in names:
+            setattr(nn.init, n, lambda tensor, *args, **kwargs: tensor)
+        yield
+    finally:
+        for n, f in saved.items():
+            setattr(nn.init, n, f)
 
 
 # -- saving ------------------------------------------------------------------------------------

@@ -272,3 +272,58 @@ def test_grouped_samples_share_mesh_shift_and_flip(tiny_cache):
         assert len({x["image"].tobytes() for x in s}) == 4  # different query images
     half = SampleDataset(cache_items(d / "cache", [man]), mc, AugmentConfig(realism=2.0, compose_scale=0.5), seed=3)
     assert half[0]["image"].shape == (3, 64, 64) and np.isfinite(half[0]["image"]).all()
+
+
+def test_init_from_a_model_with_fewer_views_grows_them(tmp_path):
+    """A checkpoint of the paper's 12 views initialises a model with 6 more views at elevation 60:
+    old columns land in their new places, new ones start neutral, so the 12 shared views give the same
+    outputs; the skip maps gain prior columns for the new views."""
+    from pfs_cli.model import PAPER_VIEW_AZIMUTHS_DEG as AZ, PAPER_VIEW_ELEVATIONS_DEG as EL, PoseNet
+    from pfs_cli.train import init_model_from
+
+    over = TINY_MODEL
+    old_cfg = TrainConfig(encoder="mv", fusion="match", resnet_width=8, image_size_px=64, model_overrides=over)
+    torch.manual_seed(0)
+    old = PoseNet(old_cfg.model_config(32)).eval()
+    with torch.no_grad():  # a learned-looking first layer, not its random init only
+        old.compress[0].weight.mul_(3.0)
+    path = tmp_path / "checkpoint.pt"
+    torch.save({"model": old.state_dict(), "config": json.dumps(old_cfg.to_dict())}, path)
+
+    grown_over = {**over, "view_azimuths_deg": list(AZ) + [0, 60, 120, 180, 240, 300],
+                  "view_elevations_deg": list(EL) + [60.0] * 6}
+    new_cfg = TrainConfig(encoder="mv", fusion="match", resnet_width=8, image_size_px=64, model_overrides=grown_over)
+    new = PoseNet(new_cfg.model_config(32)).eval()
+    rep = init_model_from(new, str(path))
+    assert rep["copied"] == rep["of"]  # every tensor came from the checkpoint, the grown ones included
+    w_old, w_new = old.compress[0].weight, new.compress[0].weight
+    f, img = 16, 64
+    assert torch.equal(w_new[:, : 12 * f], w_old[:, : 12 * f])
+    assert torch.equal(w_new[:, 18 * f: 18 * f + img], w_old[:, 12 * f: 12 * f + img])
+    assert torch.equal(w_new[:, 18 * f + img: 18 * f + img + 12], w_old[:, 12 * f + img:])
+    assert not w_new[:, 12 * f: 18 * f].any() and not w_new[:, -6:].any()
+    # The 'views' matcher compares each view on its own: on the shared views the grown model = the old one.
+    images, views = torch.rand(2, 3, 64, 64), torch.rand(2, 18, 3, 32, 32)
+    with torch.no_grad():
+        a, b = old(images, shape=views[:, :12]), new(images, shape=views)
+    for k in ("azimuth_logits", "elevation_logits", "inplane_offsets"):
+        assert torch.allclose(a[k], b[k], atol=1e-5), k
+
+    # match skip: the old columns copied, the new ones a scaled Gaussian prior of their own views
+    over_s = {**over, "match_skip": True}
+    torch.manual_seed(1)
+    old_s = PoseNet(TrainConfig(encoder="mv", fusion="match", resnet_width=8, model_overrides=over_s).model_config(32))
+    with torch.no_grad():
+        old_s.match_to_ele.weight.mul_(2.0)
+    old_s_cfg = TrainConfig(encoder="mv", fusion="match", resnet_width=8, model_overrides=over_s)
+    torch.save({"model": old_s.state_dict(), "config": json.dumps(old_s_cfg.to_dict())}, path)
+    new_s = PoseNet(TrainConfig(encoder="mv", fusion="match", resnet_width=8,
+                                model_overrides={**grown_over, "match_skip": True})
+                    .model_config(32))
+    prior = new_s.match_to_ele.weight.detach().clone()
+    init_model_from(new_s, str(path))
+    w = new_s.match_to_ele.weight.detach()
+    assert torch.equal(w[:, :12], old_s.match_to_ele.weight.detach())
+    assert torch.allclose(w[:, 12:], 2.0 * prior[:, 12:], rtol=1e-4)
+    # elevation-60 views vote for the elevation bins near 60 deg (bin centres -82.5 ... 82.5)
+    assert int(w[:, 12].argmax()) in (9, 10)

@@ -89,6 +89,15 @@ class CacheConfig:
     # Seed of the per-mesh random streams (mixed with the mesh id).
     seed: int = 0
 
+    @classmethod
+    def wide(cls, **overrides) -> "CacheConfig":
+        """Views at elevations -30, 0, 30 and 60 and query viewpoints spread wider than the defaults:
+        half the elevations uniform in [-30, 88] (top-down photos: LM-O's median is 39 deg), in-plane
+        N(0, 25) for 30% of queries, clipped at 75 (the session-4 model; benchmarks/trials.md)."""
+        base = dict(view_az_step_deg=15.0, view_elevations_deg=(-30.0, 0.0, 30.0, 60.0), elev_low_prob=0.5,
+                    elev_wide=(-30.0, 88.0), inplane_small_prob=0.7, inplane_wide_std=25.0, inplane_clip=75.0)
+        return cls(**{**base, **overrides})
+
     def __post_init__(self):
         object.__setattr__(self, "view_elevations_deg", tuple(float(e) for e in self.view_elevations_deg))
         object.__setattr__(self, "object_fill", tuple(float(v) for v in self.object_fill))
@@ -510,3 +519,47 @@ def npz_bytes(arrays: dict[str, np.ndarray]) -> int:
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     return buf.getbuffer().nbytes
+
+
+def rerender_view_grid(cache_dir: str | os.PathLike, manifests, view_elevations_deg) -> dict:
+    """Re-render only the grey view grid of every sample of a finished cache at ``view_elevations_deg``.
+
+    The query renders (and so a test set composed from them) stay as they are; the views of the
+    elevations already there come out the same (the grid is deterministic). Each npz and then
+    ``cache.json`` are replaced atomically, so a killed run can be started again. Returns counts.
+    """
+    from pfs_cli.mesh import load_mesh
+
+    from .corpora import load_manifests
+
+    cache_dir = Path(cache_dir)
+    old = load_cache_config(cache_dir)
+    cfg = dataclasses.replace(old, view_elevations_deg=tuple(float(e) for e in view_elevations_deg))
+    entries = {e.id: e for e in load_manifests(manifests)}
+    renderer, done, t0 = _renderer(), 0, time.perf_counter()
+    for path in sorted((cache_dir / "samples").glob("*.npz")):
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
+        if [float(e) for e in arrays["view_elevations_deg"]] == list(cfg.view_elevations_deg):
+            continue  # done by an earlier, interrupted run
+        meta = json.loads(str(arrays["meta"]))
+        if meta["id"] not in entries:
+            raise CacheError(f"{path}: mesh {meta['id']} is not in the given manifests")
+        mesh = load_mesh(entries[meta["id"]].path, up=meta["up"])
+        if mesh.sha256 != meta["sha256"]:
+            raise CacheError(f"{path}: the mesh file of {meta['id']} changed since the cache was built")
+        renderer._scenes.clear()
+        arrays["views"] = render_view_grid(renderer, mesh, cfg)
+        arrays["view_elevations_deg"] = np.asarray(cfg.view_elevations_deg, np.float32)
+        meta["cache_config"] = cfg.digest()
+        arrays["meta"] = np.array(json.dumps(meta))
+        write_npz_atomic(path, arrays)
+        done += 1
+    _close_renderer()
+    info = cache_dir / "cache.json"
+    rec = json.loads(info.read_text())
+    rec.update(config=cfg.to_dict(), config_digest=cfg.digest())
+    tmp = info.with_name(f".{info.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(rec, indent=1))
+    os.replace(tmp, info)
+    return {"rerendered": done, "seconds": time.perf_counter() - t0, "view_elevations_deg": list(cfg.view_elevations_deg)}
