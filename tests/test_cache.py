@@ -237,3 +237,45 @@ def test_a_crashing_worker_fails_only_its_mesh(tmp_path, monkeypatch):
     rep = build_cache([man], tmp_path / "cache", CFG, workers=1, progress=False)
     assert rep.done == 2 and [f["id"] for f in rep.failed] == ["procedural-1"]
     assert "worker process died" in rep.failed[0]["reason"]
+
+
+def test_rerender_views_adds_elevations_and_keeps_the_queries(tmp_path, renderer):
+    """`pfs data rerender-views`: the grid gains elevations (real renders of the mesh, the old ones
+    bit-identical), the query renders are untouched, cache.json follows, and a dataset with a
+    four-elevation model layout reads it."""
+    from typer.testing import CliRunner
+
+    from pfs_cli.cli import app
+
+    man = _procedural_manifest(tmp_path, 2)
+    cache = tmp_path / "cache"
+    build_cache([man], cache, CFG, workers=0, progress=False)
+    path = cache / "samples" / "procedural-0.npz"
+    with np.load(path) as z:
+        before = {k: z[k] for k in z.files}
+    res = CliRunner().invoke(app, ["data", "rerender-views", str(cache), "--manifest", str(man),
+                                   "--view-elevations=-30,0,30,60"])
+    assert res.exit_code == 0, res.output
+    assert "2 meshes re-rendered" in res.output
+    with np.load(path) as z:
+        after = {k: z[k] for k in z.files}
+    assert after["views"].shape == (4, 24, 48, 48)
+    np.testing.assert_array_equal(after["views"][1:3], before["views"])
+    for k in before:
+        if k.startswith("q") or k == "points":
+            np.testing.assert_array_equal(after[k], before[k])
+    mesh = load_mesh(json.loads(Path(man).read_text())["entries"][0]["path"], up="z")
+    renderer._scenes.clear()
+    fresh, _ = renderer.render_views(mesh, 48, elevations_deg=(60.0,), azimuths_deg=(0.0, 90.0), style="grey")
+    assert np.abs(after["views"][3, [0, 6]].astype(int) - fresh[..., 0].astype(int)).max() <= 1
+    assert json.loads((cache / "cache.json").read_text())["config"]["view_elevations_deg"] == [-30, 0, 30, 60]
+    layout_el = LAYOUT_EL + (60.0,) * 6 + (-30.0,) * 6
+    mc = ModelConfig(view_size_px=48, image_size_px=64, view_azimuths_deg=LAYOUT_AZ * 2, view_elevations_deg=layout_el)
+    ds = SampleDataset(cache_items(cache, [man], splits=("train",)), mc, AugmentConfig(realism=0), seed=1, length=4)
+    assert ds[0]["views"].shape == (24, 3, 48, 48)
+    again = CliRunner().invoke(app, ["data", "rerender-views", str(cache), "--manifest", str(man),
+                                     "--view-elevations=-30,0,30,60"])
+    assert again.exit_code == 0 and "0 meshes re-rendered" in again.output  # a finished run is not redone
+    bad = CliRunner().invoke(app, ["data", "rerender-views", str(tmp_path / "nope"), "--manifest", str(man),
+                                   "--view-elevations=0,95"])
+    assert bad.exit_code != 0 and "Traceback" not in bad.output
