@@ -652,12 +652,11 @@ def data_build_corpora_cmd(
 
 
 def _parse_elevations(text: str) -> tuple[float, ...]:
-    try:
-        vals = tuple(float(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise typer.BadParameter(f"--view-elevations {text!r}: give degrees separated by commas, e.g. 0,30") from None
-    if not vals or any(not -90.0 < v < 90.0 for v in vals) or len(set(vals)) != len(vals):
-        raise typer.BadParameter(f"--view-elevations {text!r}: distinct elevations strictly between -90 and 90 deg")
+    from .errors import PfsError
+
+    vals = tuple(_floats(text, "--view-elevations"))
+    if any(not -90.0 < v < 90.0 for v in vals) or len(set(vals)) != len(vals):
+        raise PfsError(f"--view-elevations {text!r}: give distinct elevations strictly between -90 and 90 deg")
     return vals
 
 
@@ -681,6 +680,7 @@ def data_build_cache_cmd(
 ):
     """Render the sample cache: per mesh a grid of grey views and many random query renders."""
     from .data.cache import CacheConfig, build_cache
+    from .errors import PfsError
 
     kw = dict(view_size_px=view_size, view_az_step_deg=view_az_step, n_queries=queries)
     if view_elevations is not None:
@@ -688,7 +688,7 @@ def data_build_cache_cmd(
     try:
         cfg = CacheConfig.wide(**kw) if wide else CacheConfig(**kw)
     except ValueError as e:
-        raise typer.BadParameter(str(e)) from None
+        raise PfsError(str(e)) from None
     rep = build_cache([str(m) for m in manifests], out, config=cfg, workers=workers, splits=tuple(splits.split(",")),
                       limit=limit, retry_failed=retry_failed)
     d = rep.to_dict()
