@@ -165,6 +165,21 @@ def test_synthetic_testset_and_report(tmp_path):
         else:  # the transforms act on views: ignored, and the report says so
             assert not evaluate_synthetic(model, tmp_path / "ts", tta=True, limit=2)["tta"]
     assert again.shape == (6, 64, 64, 3)
+    # one record per sample: the error is the geodesic distance of its own predicted and true angles
+    from pfs_cli.pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
+
+    rec = rep["samples"][4]
+    assert len(rep["samples"]) == 6 and rec["category"] == "b" and rec["mesh"] == "procedural-11"
+    assert abs(rec["err_deg"] - geodesic_error_deg(viewpoint_to_rotation(Viewpoint(*rec["pred_deg"])),
+                                                   viewpoint_to_rotation(Viewpoint(*rec["true_deg"])))) < 1e-6
+    # weights wanting views at an elevation the test set lacks: one clear error naming the fix
+    from pfs_cli.synthetic_eval import SyntheticTestsetError
+
+    az = (0.0, 60.0, 120.0, 180.0, 240.0, 300.0)
+    wide = PoseNet(ModelConfig(resnet_width=8, image_size_px=64, view_size_px=32, view_azimuths_deg=az * 3,
+                               view_elevations_deg=(0.0,) * 6 + (30.0,) * 6 + (60.0,) * 6, **TINY_MODEL))
+    with pytest.raises(SyntheticTestsetError, match="rerender-views"):
+        evaluate_synthetic(wide, tmp_path / "ts", limit=2)
 
 
 @pytest.mark.slow
