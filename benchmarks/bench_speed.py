@@ -6,8 +6,8 @@
 Every number is the median of ``--repeats`` runs of a fresh process (wall clock, this
 machine, whatever else runs on it: the load average is recorded). Weights are random
 init at the CPU-default and the paper's sizes: speed does not depend on the values.
-``--shipped`` times the shipped default weights instead, with and without test-time
-augmentation, and writes benchmarks/results/speed-shipped.json.
+``--shipped`` times the shipped default weights instead (or ``--weights FILE``), with and
+without test-time augmentation, and writes benchmarks/results/speed-shipped.json.
 """
 
 from __future__ import annotations
@@ -121,6 +121,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--images", type=int, default=200)
     ap.add_argument("--shipped", action="store_true", help="time the shipped default weights, TTA on and off")
+    ap.add_argument("--weights", default=None, help="with --shipped: time this weights file instead of the default")
     args = ap.parse_args()
     n = args.repeats
     from pfs_cli.model import ModelConfig
@@ -132,9 +133,10 @@ def main() -> None:
         if args.shipped:
             from pfs_cli.weights import DEFAULT_WEIGHTS_NAME, load_weights
 
-            configs = {"shipped": load_weights(DEFAULT_WEIGHTS_NAME).config}
-            weights = {"shipped": DEFAULT_WEIGHTS_NAME}
-            out["weights"] = load_weights(DEFAULT_WEIGHTS_NAME).id.as_dict()
+            name = args.weights or DEFAULT_WEIGHTS_NAME
+            configs = {"shipped": load_weights(name).config}
+            weights = {"shipped": name}
+            out["weights"] = load_weights(name).id.as_dict()
         else:
             configs = {"cpu-default": ModelConfig.cpu_default(), "paper-224": ModelConfig.paper()}
             weights = {k: make_random_weights(tmp / f"{k}.pt", c, name=k) for k, c in configs.items()}

@@ -25,6 +25,33 @@ def f(v, nd=1):
     return "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{nd}f}"
 
 
+def describe_tta(report: dict) -> str:
+    tr = report.get("tta_transforms") or [[0.0, False]]
+    shifts = sorted({float(t[0]) for t in tr})
+    mirror = any(bool(t[1]) for t in tr)
+    return (f"{len(tr)} passes over the shape azimuth shifts {'/'.join(f'{v:g}' for v in shifts)} deg"
+            + (", each with and without a mirror" if mirror else "") + ", averaged")
+
+
+def by_elevation_table(syn_mv: dict, lmo_report: Path) -> list[str]:
+    """Acc_pi/6 per true-elevation band on both sets, when the per-sample records are there."""
+    if "samples" not in syn_mv or not lmo_report.exists():
+        return []
+    import contextlib
+    import io
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    from error_by_elevation import main as table
+
+    tmp = RES / ".synthetic-mv-samples.json"
+    tmp.write_text(json.dumps(syn_mv))
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        table([f"novel={tmp}", f"lmo-dev={lmo_report}"])
+    tmp.unlink()
+    return buf.getvalue().strip().splitlines()
+
+
 def main(out_dir: str) -> None:
     src = Path(out_dir)
     RES.mkdir(parents=True, exist_ok=True)
@@ -56,12 +83,11 @@ def main(out_dir: str) -> None:
          "Produced by `bash benchmarks/run_accuracy.sh WEIGHTS BASELINE TESTSET LMO OUT` and",
          "`python benchmarks/make_accuracy_md.py OUT` (this file and `results/accuracy/` are written by",
          "the second). Weights: `%s` (sha256 `%s`), trained by `pfs train --config` with, in turn,"
-         " `benchmarks/train_configs/match_pretrain.json`, `mv_default.json` and `mv_effnet.json`"
+         " `benchmarks/train_configs/match_pretrain.json`, `mv_default.json`, `mv_effnet.json` and `mv_wide.json`"
          " (each starts from the one before);" % (w["name"], str(w["sha256"])[:16]),
          "Baseline: `benchmarks/train_configs/baseline.json`. Budgets and what was tried: [trials.md](trials.md).",
-         "Test-time augmentation (`--tta`, the default of `pfs predict` and `pfs eval`: 8 passes over the shape "
-         "azimuth shifts 0/15/30/45 deg, with and without a mirror, averaged) is on unless a row says otherwise; "
-         "it does not apply to the Baseline and PC models.", "",
+         "Test-time augmentation (`--tta`, the default of `pfs predict` and `pfs eval`: %s) is on unless a row "
+         "says otherwise; it does not apply to the Baseline and PC models." % describe_tta(syn["mv"]), "",
          "## Novel objects, synthetic (`pfs eval synthetic`)", "",
          f"{syn['mv']['testset']['n_samples']} samples of {syn['mv']['testset']['n_meshes']} held-out meshes "
          f"(seed {syn['mv']['testset']['seed']}; Sweet Home 3D Vehicles and Characters held out whole, held-out "
@@ -85,7 +111,12 @@ def main(out_dir: str) -> None:
             readme_rows.append(f"| {label} | {f(o['acc_pi6'])} | {f(o['median_err_deg'])} |")
     L += ["",
           "Targets of issue 6 for the default model: Ours (MV) >= 80% / <= 12 deg on novel objects, "
-          "+10 points over the Baseline and over the random shape.", "",
+          "+10 points over the Baseline and over the random shape.", ""]
+    by_elev = by_elevation_table(syn["mv"], src / "lmo-dev" / "report.json")
+    if by_elev:
+        L += ["Ours (MV) by the true camera elevation of the sample (`benchmarks/error_by_elevation.py` on the "
+              "per-sample records of both reports):", "", *by_elev, ""]
+    L += [
           "## Real photos: lmo-dev (`pfs eval bop`)", "",
           "```sh", "pfs eval bop ../shared/data/lmo-dev --objects 1,6,8,10 --min-visib 0.8 --box gt_visib \\",
           "    --weights WEIGHTS --baseline-weights BASELINE --random-shape --out OUT", "```", "",

@@ -10,6 +10,7 @@ and units (see :mod:`pfs_cli.mesh`). Records: :func:`pose_record`, docs/OUTPUT.m
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +40,16 @@ class PoseEstimate:
     bbox: tuple  # (x, y, w, h) used for the crop
     R_norm2cam: np.ndarray = field(repr=False, default=None)  # for drawing: pose of the norm mesh
     t_norm2cam: np.ndarray | None = field(repr=False, default=None)  # norm units
+
+
+def tta_grid_step_deg(view_azimuths_deg, shifts_deg) -> int:
+    """The largest whole-degree azimuth step whose grid holds every view azimuth, shifted and mirrored."""
+    step = 0
+    for a in [*view_azimuths_deg, *shifts_deg]:
+        if abs(a - round(a)) > 1e-9:
+            raise ValueError(f"test-time augmentation needs whole-degree view azimuths and shifts, got {a}")
+        step = math.gcd(step, int(round(a)) % 360)
+    return step or 360
 
 
 class Predictor:
@@ -98,13 +109,15 @@ class Predictor:
         return ShapeEmbedding(feature, meta, mesh=mesh)
 
     def _tta_views(self, mesh):
-        """Views [T, V, 3, S, S] of the shape under each TTA transform, selected from one 15 deg grid."""
+        """Views [T, V, 3, S, S] of the shape under each TTA transform, selected from one grid of renders
+        (its azimuth step: the largest that holds every view under every shift; 15 deg for shifts of 15)."""
         import torch
 
         from .data.dataset import select_views
         from .model.decode import TTA_TRANSFORMS
 
-        cfg, step = self.config, 15.0
+        cfg = self.config
+        step = float(tta_grid_step_deg(cfg.view_azimuths_deg, [s for s, _ in TTA_TRANSFORMS]))
         elevations = sorted(set(cfg.view_elevations_deg))
         azimuths = [k * step for k in range(int(360 / step))]
         vps = [Viewpoint(a, e, 0.0) for e in elevations for a in azimuths]

@@ -106,7 +106,8 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     meshes, seed 0): the gap to the true-shape result is what the shape input adds.
     ``tta``: average over the shape shifts and mirrors of
     :data:`pfs_cli.model.decode.TTA_TRANSFORMS` (8 forward passes per sample; encoder 'mv'
-    only, ignored for the others, and the report's ``tta`` says which was done).
+    only, ignored for the others, and the report's ``tta`` says which was done), or over an
+    explicit list of ``(shift_deg, flip)`` transforms (``tta_transforms`` in the report).
 
     Returns the report dict: ``overall`` {acc_pi6, median_err_deg, n}, ``per_category``
     {cat: {...}}, ``mean_over_categories`` {acc_pi6, median_err_deg}, weights id, test set info,
@@ -151,8 +152,13 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         shift = int(np.random.default_rng(0).integers(1, len(items)))
         shape_of = {it: items[(k + shift) % len(items)] for k, it in enumerate(items)}
 
-    tta = bool(tta) and mc.encoder == "mv"  # the shape transforms act on views
-    transforms = TTA_TRANSFORMS if tta else ((0.0, False),)
+    if isinstance(tta, (list, tuple)):  # an explicit set of (shift_deg, flip) transforms
+        transforms = tuple((float(sh), bool(fl)) for sh, fl in tta) or ((0.0, False),)
+    else:
+        transforms = TTA_TRANSFORMS if tta else ((0.0, False),)
+    if mc.encoder != "mv":  # the shape transforms act on views
+        transforms = ((0.0, False),)
+    tta = len(transforms) > 1
 
     features: dict[tuple, torch.Tensor] = {}  # (mesh, shift, flip) -> shape feature: each encoded once
 
@@ -204,6 +210,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         "weights": wid,
         "random_shape": bool(random_shape),
         "tta": bool(tta),
+        "tta_transforms": [list(t) for t in transforms],
         "model_config": mc.to_dict(),
         "testset": {"dir": str(tdir), **{k: info[k] for k in ("seed", "n_samples", "n_meshes", "created")}},
         "overall": {"acc_pi6": acc_pi6(errs), "median_err_deg": median_error(errs), "n": int(len(errs))},

@@ -268,3 +268,15 @@ def test_tta_embedding_holds_eight_rows_and_no_tta_uses_the_first(tmp_path, weig
     bad = save_embedding(e8, tmp_path / "bad.npz")
     res = run("predict", photo, bad, "--weights", weights["a"])
     assert res.exit_code == 1 and "test-time transforms" in res.output and "Traceback" not in res.output
+
+
+def test_tta_grid_step_is_the_largest_that_holds_every_shifted_view():
+    from pfs_cli.model import PAPER_VIEW_AZIMUTHS_DEG
+    from pfs_cli.predict import tta_grid_step_deg
+
+    assert tta_grid_step_deg(PAPER_VIEW_AZIMUTHS_DEG, (0, 15, 30, 45)) == 15
+    assert tta_grid_step_deg(PAPER_VIEW_AZIMUTHS_DEG, (0, 30)) == 30
+    assert tta_grid_step_deg(PAPER_VIEW_AZIMUTHS_DEG, (0,)) == 60
+    assert tta_grid_step_deg((0, 45, 90), (0, 10)) == 5
+    with pytest.raises(ValueError, match="whole-degree"):
+        tta_grid_step_deg((0, 60), (7.5,))
