@@ -27,9 +27,11 @@ if __name__ == "__main__":
     ap.add_argument("weights")
     ap.add_argument("set_dir")
     ap.add_argument("--bf16", action="store_true")
+    ap.add_argument("--only", default="", help="comma-separated variant numbers (0-based) to run; default all")
     a = ap.parse_args()
     model = load_weights(a.weights).model
-    for name, tr in VARIANTS.items():
+    picked = [int(i) for i in a.only.split(",") if i] or range(len(VARIANTS))
+    for name, tr in [list(VARIANTS.items())[i] for i in picked]:
         r = evaluate_synthetic(model, a.set_dir, tta=tr, bf16=a.bf16)
         print(json.dumps({"variant": name, "passes": len(tr), "acc_pi6": round(r["overall"]["acc_pi6"], 2),
                           "median_err_deg": round(r["overall"]["median_err_deg"], 2), "n": r["overall"]["n"],

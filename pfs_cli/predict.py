@@ -70,7 +70,7 @@ class Predictor:
         self.bf16 = bool(bf16)
         self.batch_size = int(batch_size)
         # Test-time augmentation (encoder 'mv'): the shape embedded under the azimuth shifts and mirrors of
-        # pfs_cli.model.decode.TTA_TRANSFORMS; predict averages the 8 passes (benchmarks/accuracy.md).
+        # pfs_cli.model.decode.TTA_TRANSFORMS; predict averages the passes (benchmarks/accuracy.md).
         self.tta = bool(tta) and self.config.encoder == "mv"
         self._renderer = None
         self.load_seconds = time.perf_counter() - t0

@@ -214,45 +214,50 @@ def test_wrong_weights_files_are_refused_with_one_line(tmp_path, weights, horse_
         assert res.returncode == 1 and len(res.stderr.strip().splitlines()) == 1 and fragment in res.stderr, res.stderr
 
 
-def test_tta_views_are_the_shifted_and_mirrored_shapes(weights, horse_path):
-    """Transform (0, no mirror) gives exactly the plain views; (0, mirror) gives, for the view at
-    azimuth a, the render at -a mirrored; (15, no mirror) the render at a - 15 (real renders)."""
+def test_tta_views_are_the_shifted_and_mirrored_shapes(weights, horse_path, monkeypatch):
+    """Transform (0, no mirror) gives exactly the plain views; (s, mirror) gives, for the view at
+    azimuth a, the render at -a - s mirrored; (s, no mirror) the render at a - s (real renders).
+    Checked for the default transforms and for a set with 15 deg shifts and mirrors."""
     from pfs_cli.mesh import load_mesh
-    from pfs_cli.model.decode import TTA_TRANSFORMS
+    from pfs_cli.model import decode
     from pfs_cli.pose import Viewpoint
     from pfs_cli.predict import Predictor
 
     p = Predictor(weights["a"])
     mesh = load_mesh(horse_path)
     cfg = p.config
-    x = p._tta_views(mesh)
-    assert x.shape == (len(TTA_TRANSFORMS), 12, 3, 32, 32)
     to_u8 = lambda t: (t.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)  # noqa: E731
     plain = p.renderer.render_view_list(mesh, [Viewpoint(a, e, 0) for a, e in zip(cfg.view_azimuths_deg,
                                                                                   cfg.view_elevations_deg)], 32)
-    assert all(np.array_equal(to_u8(x[0, v]), plain[v]) for v in range(12))
-    mirror = TTA_TRANSFORMS.index((0.0, True))
-    shift = TTA_TRANSFORMS.index((15.0, False))
-    for v in (1, 8):  # azimuths 60 (elevation 0) and 120 (elevation 30)
-        a, e = cfg.view_azimuths_deg[v], cfg.view_elevations_deg[v]
-        at_minus_a = p.renderer.render_view_list(mesh, [Viewpoint(-a, e, 0)], 32)[0]
-        assert np.array_equal(to_u8(x[mirror, v]), at_minus_a[:, ::-1])
-        at_a_minus_15 = p.renderer.render_view_list(mesh, [Viewpoint(a - 15, e, 0)], 32)[0]
-        assert np.array_equal(to_u8(x[shift, v]), at_a_minus_15)
+    for transforms in (decode.TTA_TRANSFORMS, ((0.0, False), (15.0, False), (0.0, True), (45.0, True))):
+        monkeypatch.setattr(decode, "TTA_TRANSFORMS", transforms)
+        x = p._tta_views(mesh)
+        assert x.shape == (len(transforms), 12, 3, 32, 32)
+        assert transforms[0] == (0.0, False)
+        assert all(np.array_equal(to_u8(x[0, v]), plain[v]) for v in range(12))
+        for k, (shift, flip) in enumerate(transforms[1:], start=1):
+            for v in (1, 8):  # azimuths 60 (elevation 0) and 120 (elevation 30)
+                a, e = cfg.view_azimuths_deg[v], cfg.view_elevations_deg[v]
+                src = (-a if flip else a) - shift
+                want = p.renderer.render_view_list(mesh, [Viewpoint(src, e, 0)], 32)[0]
+                assert np.array_equal(to_u8(x[k, v]), want[:, ::-1] if flip else want), (shift, flip, v)
 
 
-def test_tta_embedding_holds_eight_rows_and_no_tta_uses_the_first(tmp_path, weights, horse_path):
+def test_tta_embedding_holds_a_row_per_transform_and_no_tta_uses_the_first(tmp_path, weights, horse_path):
     emb = tmp_path / "horse.npz"
     res = run("embed-shape", horse_path, "--out", emb, "--weights", weights["a"], "--json")
     info = json.loads(res.stdout)
-    assert info["tta_transforms"] == 8 and info["dim"] == 12 * 256
+    from pfs_cli.model.decode import TTA_TRANSFORMS
+
+    n_tta = len(TTA_TRANSFORMS)
+    assert n_tta > 1 and info["tta_transforms"] == n_tta and info["dim"] == 12 * 256
     plain = tmp_path / "plain.npz"
     assert json.loads(run("embed-shape", horse_path, "--out", plain, "--weights", weights["a"], "--no-tta",
                           "--json").stdout)["tta_transforms"] == 1
     from pfs_cli.embedding import load_embedding
 
     e8, e1 = load_embedding(emb), load_embedding(plain)
-    assert e8.feature.shape == (8, 12 * 256) and e1.feature.shape == (12 * 256,)
+    assert e8.feature.shape == (n_tta, 12 * 256) and e1.feature.shape == (12 * 256,)
     assert np.allclose(e8.feature[0], e1.feature, atol=1e-5)
     photo = PHOTOS / "horse_01.jpg"
     no_tta = json.loads(run("predict", photo, emb, "--weights", weights["a"], "--json", "--no-tta").stdout)
@@ -264,7 +269,7 @@ def test_tta_embedding_holds_eight_rows_and_no_tta_uses_the_first(tmp_path, weig
     jsonschema.validate(with_tta, SCHEMA)
     from pfs_cli.embedding import save_embedding
 
-    e8.feature = e8.feature[:3]  # rows that do not fit the 8 recorded transforms: one clear line
+    e8.feature = np.concatenate([e8.feature, e8.feature[:1]])  # rows that do not fit the recorded transforms
     bad = save_embedding(e8, tmp_path / "bad.npz")
     res = run("predict", photo, bad, "--weights", weights["a"])
     assert res.exit_code == 1 and "test-time transforms" in res.output and "Traceback" not in res.output
