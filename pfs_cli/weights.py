@@ -311,16 +311,20 @@ def _atomic_write_bytes(path: Path, write) -> None:
 
 
 def save_weights(model: PoseNet, path: str | os.PathLike, name: str, provenance: dict[str, Any],
-                 metrics: dict[str, Any] | None = None) -> Path:
+                 metrics: dict[str, Any] | None = None, fp16: bool = False) -> Path:
     """Write ``model``'s state dict to ``path`` (.pt) and its manifest beside it; returns the manifest path.
 
     ``provenance``: JSON-safe dict, e.g. {"kind": "trained", "data": ..., "command": ...,
     "seed": ..., "steps": ..., "date": ...} or {"kind": "random init", "seed": 0}.
+    ``fp16``: store the floating-point tensors as float16 (half the file; loading casts them back
+    to float32, so the model runs as before on float16-rounded weights: measure before shipping).
     """
     path = Path(path)
     if path.suffix != WEIGHTS_SUFFIX:
         raise WeightsError(f"{path}: weight files must end in {WEIGHTS_SUFFIX}; choose a .pt output path")
     state = {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
+    if fp16:
+        state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
     _atomic_write_bytes(path, lambda f: torch.save(state, f))
     manifest = {
         "format": FORMAT_NAME,
@@ -330,6 +334,7 @@ def save_weights(model: PoseNet, path: str | os.PathLike, name: str, provenance:
         "sha256": file_sha256(path),
         "size_bytes": path.stat().st_size,
         "n_parameters": count_parameters(model),
+        "storage_dtype": "float16" if fp16 else "float32",
         "model_config": model.config.to_dict(),
         "convention_id": CONVENTION_ID,
         "provenance": dict(provenance),

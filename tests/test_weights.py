@@ -191,6 +191,31 @@ def test_registry_resolves_shipped_names_and_paths(tmp_path, monkeypatch):
 def test_shipped_weights_hash_and_strict_load(name):
     loaded = W.load_weights(name)
     assert loaded.id.sha256 == W.file_sha256(loaded.path)
+    assert loaded.path.stat().st_size <= 50e6  # issue 6: the package's default weights stay <= 50 MB
+    assert all(p.dtype == torch.float32 for p in loaded.model.parameters())
+
+
+def test_fp16_storage_halves_the_file_and_loads_as_float32(tiny_weights, tmp_path):
+    """`python -m weights_tools fp16`: same name and config, float16 on disk, float32 in memory, outputs
+    within float16 rounding of the original's; the output may not overwrite its input."""
+    path, cfg = tiny_weights
+    out = tmp_path / "half" / "tiny.pt"
+    res = CliRunner().invoke(app, ["fp16", str(path), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    half, full = W.load_weights(out), W.load_weights(path)
+    m = json.loads(out.with_suffix(".json").read_text())
+    assert m["storage_dtype"] == "float16" and m["name"] == "tiny-test" and half.config == cfg
+    assert m["provenance"]["fp16_from_sha256"] == W.file_sha256(path)
+    assert out.stat().st_size < 0.6 * path.stat().st_size
+    assert all(v.dtype in (torch.float16, torch.int64) for v in torch.load(out, weights_only=True).values())
+    assert all(p.dtype == torch.float32 for p in half.model.parameters())
+    torch.manual_seed(0)
+    images, views = torch.rand(2, 3, 32, 32), torch.rand(2, 12, 3, 32, 32)
+    with torch.no_grad():
+        a, b = full.model.forward_full(images, views), half.model.forward_full(images, views)
+    assert all(torch.allclose(a[k], b[k], atol=2e-2, rtol=2e-2) for k in a)
+    same = CliRunner().invoke(app, ["fp16", str(path), "--out", str(path)])
+    assert same.exit_code == 1 and "other than the input" in same.output
 
 
 def test_save_rejects_bad_suffix(tmp_path):

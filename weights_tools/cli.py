@@ -105,5 +105,26 @@ def convert_original_cmd(
                f"sha256={manifest['sha256']}")
 
 
+@app.command("fp16")
+def fp16_cmd(
+    file: Annotated[str, typer.Argument(help="Weight file (.pt) or shipped name.")],
+    out: Annotated[Path, typer.Option("--out", help="Output weight file (.pt); the manifest goes beside it.")],
+) -> None:
+    """Re-save weights with float16 storage (half the size): same name, provenance and config."""
+    from pfs_cli.weights import WeightsError, load_weights, read_manifest, save_weights
+
+    try:
+        src = load_weights(file, device="cpu", verify_hash=True)
+        if Path(out).resolve() == Path(src.path).resolve():
+            raise WeightsError(f"{out}: choose an output other than the input")
+        prov = {**src.manifest.get("provenance", {}), "fp16_from_sha256": src.manifest["sha256"]}
+        save_weights(src.model, out, src.manifest["name"], prov, src.manifest.get("metrics"), fp16=True)
+        manifest = read_manifest(out)
+    except (WeightsError, OSError) as e:
+        _fail(e)
+    typer.echo(f"wrote {out}: {manifest['size_bytes'] / 1e6:.1f} MB (from {src.path.stat().st_size / 1e6:.1f} MB), "
+               f"sha256={manifest['sha256']}")
+
+
 def main() -> None:
     app(prog_name="python -m weights_tools")
