@@ -147,8 +147,8 @@ def main(out_dir: str) -> None:
           f"that run alone gave the same Acc_pi/6 {f(lmo_main['acc_pi6'])}% and ADD(-S)-0.1d {f(lmo_main['add_01d'])}%. "
           f"Without test-time augmentation (`--no-tta`): Acc_pi/6 {f(lmo_no_tta['acc_pi6'])}%, MedErr "
           f"{f(lmo_no_tta['median_err_deg'])} deg, ADD(-S)-0.1d {f(lmo_no_tta['add_01d'])}%, in {t_no_tta}. "
-          "These times are single runs: on this shared machine an earlier run of the same three commands "
-          "(session 3, same weights, same results) took 31.7 s, 20.3 s and 11.8 s, so they are indicative only.", "",
+          "These times are single runs on a shared machine (the same commands took 31.7 s, 20.3 s and 11.8 s "
+          "with the 12-view session-3 model in one run and about 50% longer in another), so they are indicative only.", "",
           "## The shipped samples", "",
           "`pfs predict samples/photos/horse_NN.jpg samples/horse.obj --bbox <ground-truth box>` with the default "
           "weights, rotation error against the ground truth in the photo's JSON:", "",
