@@ -272,8 +272,8 @@ WeightsOpt = Annotated[
 ]
 Bf16Opt = Annotated[bool, typer.Option("--bf16/--fp32", help="bfloat16 autocast on the CPU (faster; see benchmarks/).")]
 TtaOpt = Annotated[bool, typer.Option("--tta/--no-tta", help="Average 8 passes over shape azimuth shifts and mirrors "
-                                      "(more accurate: benchmarks/accuracy.md; 48 renders per mesh instead of 12 and "
-                                      "about 1.7x slower in a folder run: benchmarks/speed.md).")]
+                                      "(more accurate: benchmarks/accuracy.md; 4x the view renders per mesh and "
+                                      "about 2x slower in a folder run: benchmarks/speed.md).")]
 
 
 def _predictor(weights, bf16, batch_size=32, tta=True):
