@@ -13,7 +13,8 @@ BANDS = [(-90, 0), (0, 15), (15, 30), (30, 45), (45, 60), (60, 90)]
 
 
 def errors_and_elevations(path: str):
-    d = json.loads(open(path).read())
+    with open(path) as f:
+        d = json.load(f)
     if "samples" in d:  # pfs eval synthetic
         return (np.array([s["err_deg"] for s in d["samples"]]), np.array([s["true_deg"][1] for s in d["samples"]]))
     inst = d["instances"]  # pfs eval bop

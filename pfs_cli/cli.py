@@ -682,7 +682,7 @@ def data_build_cache_cmd(
     from .data.cache import CacheConfig, build_cache
     from .errors import PfsError
 
-    kw = dict(view_size_px=view_size, view_az_step_deg=view_az_step, n_queries=queries)
+    kw = {"view_size_px": view_size, "view_az_step_deg": view_az_step, "n_queries": queries}
     if view_elevations is not None:
         kw["view_elevations_deg"] = _parse_elevations(view_elevations)
     try:

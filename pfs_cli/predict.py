@@ -48,7 +48,7 @@ def tta_grid_step_deg(view_azimuths_deg, shifts_deg) -> int:
     for a in [*view_azimuths_deg, *shifts_deg]:
         if abs(a - round(a)) > 1e-9:
             raise ValueError(f"test-time augmentation needs whole-degree view azimuths and shifts, got {a}")
-        step = math.gcd(step, int(round(a)) % 360)
+        step = math.gcd(step, int(round(float(a))) % 360)
     return step or 360
 
 

@@ -261,9 +261,9 @@ def test_rerender_views_adds_elevations_and_keeps_the_queries(tmp_path, renderer
         after = {k: z[k] for k in z.files}
     assert after["views"].shape == (4, 24, 48, 48)
     np.testing.assert_array_equal(after["views"][1:3], before["views"])
-    for k in before:
+    for k, v in before.items():
         if k.startswith("q") or k == "points":
-            np.testing.assert_array_equal(after[k], before[k])
+            np.testing.assert_array_equal(after[k], v)
     mesh = load_mesh(json.loads(Path(man).read_text())["entries"][0]["path"], up="z")
     renderer._scenes.clear()
     fresh, _ = renderer.render_views(mesh, 48, elevations_deg=(60.0,), azimuths_deg=(0.0, 90.0), style="grey")

@@ -94,8 +94,8 @@ class CacheConfig:
         """Views at elevations -30, 0, 30 and 60 and query viewpoints spread wider than the defaults:
         half the elevations uniform in [-30, 88] (top-down photos: LM-O's median is 39 deg), in-plane
         N(0, 25) for 30% of queries, clipped at 75 (the session-4 model; benchmarks/trials.md)."""
-        base = dict(view_az_step_deg=15.0, view_elevations_deg=(-30.0, 0.0, 30.0, 60.0), elev_low_prob=0.5,
-                    elev_wide=(-30.0, 88.0), inplane_small_prob=0.7, inplane_wide_std=25.0, inplane_clip=75.0)
+        base = {"view_az_step_deg": 15.0, "view_elevations_deg": (-30.0, 0.0, 30.0, 60.0), "elev_low_prob": 0.5,
+                "elev_wide": (-30.0, 88.0), "inplane_small_prob": 0.7, "inplane_wide_std": 25.0, "inplane_clip": 75.0}
         return cls(**{**base, **overrides})
 
     def __post_init__(self):
