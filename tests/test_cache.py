@@ -279,3 +279,24 @@ def test_rerender_views_adds_elevations_and_keeps_the_queries(tmp_path, renderer
     bad = CliRunner().invoke(app, ["data", "rerender-views", str(tmp_path / "nope"), "--manifest", str(man),
                                    "--view-elevations=0,95"])
     assert bad.exit_code != 0 and "Traceback" not in bad.output
+
+
+def test_an_interrupted_rerender_is_refused_until_run_again(tmp_path):
+    """A rerender-views stopped midway leaves samples of two view grids: readers refuse the cache in one
+    line naming the command to finish it, and running it again completes it."""
+    from pfs_cli.data.cache import CacheError, load_cache_config, rerender_view_grid
+    from pfs_cli.data.corpora import load_manifests
+
+    man = _procedural_manifest(tmp_path, 2)
+    cache = tmp_path / "cache"
+    build_cache([man], cache, CFG, workers=0, progress=False)
+    only_first = write_manifest(Manifest("t1", load_manifests([man])[:1]), tmp_path / "first.json")
+    with pytest.raises(CacheError, match="procedural-1 is not in the given manifests"):
+        rerender_view_grid(cache, [only_first], (0.0, 30.0, 60.0))  # stops after procedural-0
+    with pytest.raises(CacheError, match=r"did not finish.*--view-elevations=0,30,60"):
+        load_cache_config(cache)
+    with pytest.raises(CacheError, match="finish that one first"):
+        rerender_view_grid(cache, [man], (0.0, 60.0))
+    rep = rerender_view_grid(cache, [man], (0.0, 30.0, 60.0))
+    assert rep["rerendered"] == 1  # procedural-0 was done before the stop
+    assert load_cache_config(cache).view_elevations_deg == (0.0, 30.0, 60.0)

@@ -361,10 +361,17 @@ def _check_config(cache_dir: Path, cfg: CacheConfig, manifests) -> None:
     os.replace(tmp, info)
 
 
+RERENDER_KEY = "rerender_in_progress"  # cache.json: target elevations of an unfinished rerender_view_grid
+
+
 def load_cache_config(cache_dir: str | os.PathLike) -> CacheConfig:
     info = Path(cache_dir) / "cache.json"
     try:
-        return CacheConfig.from_dict(json.loads(info.read_text())["config"])
+        rec = json.loads(info.read_text())
+        if RERENDER_KEY in rec:  # its samples mix two view grids: reading them would pick wrong elevations
+            raise CacheError(f"{cache_dir}: `pfs data rerender-views` did not finish; run it again with "
+                             f"--view-elevations={','.join(f'{e:g}' for e in rec[RERENDER_KEY])}")
+        return CacheConfig.from_dict(rec["config"])
     except FileNotFoundError:
         raise CacheError(f"{cache_dir}: no cache.json; build the cache first (`pfs data build-cache`)") from None
     except (OSError, json.JSONDecodeError, KeyError, ValueError) as e:
@@ -525,41 +532,56 @@ def rerender_view_grid(cache_dir: str | os.PathLike, manifests, view_elevations_
     """Re-render only the grey view grid of every sample of a finished cache at ``view_elevations_deg``.
 
     The query renders (and so a test set composed from them) stay as they are; the views of the
-    elevations already there come out the same (the grid is deterministic). Each npz and then
-    ``cache.json`` are replaced atomically, so a killed run can be started again. Returns counts.
+    elevations already there come out the same (the grid is deterministic). Each npz is replaced
+    atomically; until the last one is done, ``cache.json`` marks the cache as mixed and
+    :func:`load_cache_config` refuses it, so a killed run is never read half-done, only run again.
     """
     from pfs_cli.mesh import load_mesh
 
     from .corpora import load_manifests
 
+    from pfs_cli.atomic import write_text_atomic
+
     cache_dir = Path(cache_dir)
-    old = load_cache_config(cache_dir)
-    cfg = dataclasses.replace(old, view_elevations_deg=tuple(float(e) for e in view_elevations_deg))
+    info = cache_dir / "cache.json"
+    target = [float(e) for e in view_elevations_deg]
+    try:
+        rec = json.loads(info.read_text())
+    except (OSError, json.JSONDecodeError):
+        load_cache_config(cache_dir)  # raises its one-line error for a missing or unreadable cache.json
+        raise
+    if rec.get(RERENDER_KEY) not in (None, target):
+        raise CacheError(f"{cache_dir}: an unfinished rerender-views was for elevations {rec[RERENDER_KEY]}; "
+                         "finish that one first")
+    if RERENDER_KEY not in rec:
+        load_cache_config(cache_dir)  # checks the recorded config
+        rec[RERENDER_KEY] = target
+        write_text_atomic(info, json.dumps(rec, indent=1))  # readers refuse the cache until the end
+    cfg = dataclasses.replace(CacheConfig.from_dict(rec["config"]), view_elevations_deg=tuple(target))
     entries = {e.id: e for e in load_manifests(manifests)}
     renderer, done, t0 = _renderer(), 0, time.perf_counter()
-    for path in sorted((cache_dir / "samples").glob("*.npz")):
-        with np.load(path) as z:
-            arrays = {k: z[k] for k in z.files}
-        if [float(e) for e in arrays["view_elevations_deg"]] == list(cfg.view_elevations_deg):
-            continue  # done by an earlier, interrupted run
-        meta = json.loads(str(arrays["meta"]))
-        if meta["id"] not in entries:
-            raise CacheError(f"{path}: mesh {meta['id']} is not in the given manifests")
-        mesh = load_mesh(entries[meta["id"]].path, up=meta["up"])
-        if mesh.sha256 != meta["sha256"]:
-            raise CacheError(f"{path}: the mesh file of {meta['id']} changed since the cache was built")
-        renderer._scenes.clear()
-        arrays["views"] = render_view_grid(renderer, mesh, cfg)
-        arrays["view_elevations_deg"] = np.asarray(cfg.view_elevations_deg, np.float32)
-        meta["cache_config"] = cfg.digest()
-        arrays["meta"] = np.array(json.dumps(meta))
-        write_npz_atomic(path, arrays)
-        done += 1
-    _close_renderer()
-    info = cache_dir / "cache.json"
-    rec = json.loads(info.read_text())
+    try:
+        for path in sorted((cache_dir / "samples").glob("*.npz")):
+            with np.load(path) as z:
+                arrays = {k: z[k] for k in z.files}
+            if [float(e) for e in arrays["view_elevations_deg"]] == target:
+                continue  # done by an earlier, interrupted run
+            meta = json.loads(str(arrays["meta"]))
+            if meta["id"] not in entries:
+                raise CacheError(f"{path}: mesh {meta['id']} is not in the given manifests")
+            mesh = load_mesh(entries[meta["id"]].path, up=meta["up"])
+            if mesh.sha256 != meta["sha256"]:
+                raise CacheError(f"{path}: the mesh file of {meta['id']} changed since the cache was built")
+            renderer._scenes.clear()
+            arrays["views"] = render_view_grid(renderer, mesh, cfg)
+            arrays["view_elevations_deg"] = np.asarray(cfg.view_elevations_deg, np.float32)
+            meta["cache_config"] = cfg.digest()
+            arrays["meta"] = np.array(json.dumps(meta))
+            write_npz_atomic(path, arrays)
+            done += 1
+    finally:
+        _close_renderer()
+    rec.pop(RERENDER_KEY)
     rec.update(config=cfg.to_dict(), config_digest=cfg.digest())
-    tmp = info.with_name(f".{info.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(rec, indent=1))
-    os.replace(tmp, info)
+    write_text_atomic(info, json.dumps(rec, indent=1))
     return {"rerendered": done, "seconds": time.perf_counter() - t0, "view_elevations_deg": list(cfg.view_elevations_deg)}
