@@ -37,19 +37,10 @@ def by_elevation_table(syn_mv: dict, lmo_report: Path) -> list[str]:
     """Acc_pi/6 per true-elevation band on both sets, when the per-sample records are there."""
     if "samples" not in syn_mv or not lmo_report.exists():
         return []
-    import contextlib
-    import io
-
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    from error_by_elevation import main as table
+    from error_by_elevation import table_lines
 
-    tmp = RES / ".synthetic-mv-samples.json"
-    tmp.write_text(json.dumps(syn_mv))
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        table([f"novel={tmp}", f"lmo-dev={lmo_report}"])
-    tmp.unlink()
-    return buf.getvalue().strip().splitlines()
+    return table_lines({"novel": syn_mv, "lmo-dev": json.loads(lmo_report.read_text())})
 
 
 def main(out_dir: str) -> None:
