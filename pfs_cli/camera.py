@@ -151,6 +151,15 @@ def square_box(bbox_xywh, scale: float = 1.0) -> tuple[float, float, float, floa
     return x + w / 2.0 - side / 2.0, y + h / 2.0 - side / 2.0, side, side
 
 
+def network_crop_box(bbox_xywh, crop_context: float) -> tuple[float, float, float, float]:
+    """The region the network sees for a box (``ModelConfig.crop_context``): the box itself (0),
+    or the square box of side ``crop_context * max(w, h)`` around its centre. The centre, and so
+    the ray of the allocentric viewpoint, is the box's in both cases."""
+    if not crop_context:
+        return tuple(float(v) for v in bbox_xywh)
+    return square_box(bbox_xywh, crop_context)
+
+
 def bbox_center(bbox_xywh) -> np.ndarray:
     x, y, w, h = (float(v) for v in bbox_xywh)
     return np.array([x + w / 2.0, y + h / 2.0])

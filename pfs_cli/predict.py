@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .camera import Intrinsics, allocentric_to_egocentric, bbox_center, ray_direction, translation_on_ray
+from .camera import (Intrinsics, allocentric_to_egocentric, bbox_center, network_crop_box, ray_direction,
+                     translation_on_ray)
 from .embedding import EmbeddingError, ShapeEmbedding, embedding_meta
 from .errors import PfsError
 from .images import resize_and_pad
@@ -154,11 +155,13 @@ class Predictor:
 
     # -- images -----------------------------------------------------------------------------
     def crops(self, images, bboxes_xywh):
-        """PIL images + boxes -> float tensor [B, 3, S, S] in [0, 1] (resize-and-pad)."""
+        """PIL images + boxes -> float tensor [B, 3, S, S] in [0, 1]: resize-and-pad of each box's
+        network crop region (``camera.network_crop_box``: the box, or a square around it)."""
         import torch
 
-        size = self.config.image_size_px
-        arr = np.stack([np.asarray(resize_and_pad(im, box, size)) for im, box in zip(images, bboxes_xywh)])
+        size, context = self.config.image_size_px, self.config.crop_context
+        arr = np.stack([np.asarray(resize_and_pad(im, network_crop_box(box, context), size))
+                        for im, box in zip(images, bboxes_xywh)])
         # NHWC bytes are already the channels_last layout: keep it (a plain permute is 3x slower in conv/BN)
         x = torch.from_numpy(arr).permute(0, 3, 1, 2).float().div_(255.0)
         return x.contiguous(memory_format=torch.channels_last)

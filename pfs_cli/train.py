@@ -189,13 +189,18 @@ class TrainConfig:
         return TrainConfig.from_dict(d)
 
     def model_config(self, view_size_px: int):
+        from pfs_cli.data.dataset import AugmentConfig
         from pfs_cli.model import ModelConfig
 
+        # The model declares the framing it is trained on, so prediction crops a box the same way:
+        # the square box scaled by the mean of the training crops' box_scale.
+        box_scale = self.augment.get("box_scale", AugmentConfig.box_scale)
         try:
+            context = {"crop_context": round(0.5 * (float(box_scale[0]) + float(box_scale[1])), 4)}
             return ModelConfig(encoder=self.encoder, fusion=self.fusion, resnet_width=self.resnet_width,
                                image_size_px=self.image_size_px, view_size_px=view_size_px,
-                               **self.model_overrides)
-        except (TypeError, ValueError) as e:
+                               **{**context, **self.model_overrides})
+        except (TypeError, ValueError, IndexError) as e:
             raise TrainError(f"bad model options: {e}") from None
 
     def realism_at(self, step: int) -> float:

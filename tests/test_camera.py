@@ -10,6 +10,7 @@ from pfs_cli.camera import (
     crop_transform,
     egocentric_to_allocentric,
     mask_to_bbox,
+    network_crop_box,
     opencv_to_opengl,
     project_points,
     ray_direction,
@@ -66,6 +67,31 @@ def test_resize_and_pad_fills_outside_the_image_with_zero():
     img = Image.new("RGB", (50, 50), (200, 100, 50))
     crop = np.asarray(resize_and_pad(img, (30, 30, 40, 40), 40))
     assert crop[5, 5].tolist() == [200, 100, 50] and crop[35, 35].tolist() == [0, 0, 0]
+
+
+def test_network_crop_box_is_the_box_or_a_square_around_its_centre():
+    box = (100, 50, 40, 80)
+    assert network_crop_box(box, 0.0) == box
+    x, y, w, h = network_crop_box(box, 1.25)
+    assert w == h == pytest.approx(100) and (x + w / 2, y + h / 2) == pytest.approx((120, 90))
+
+
+def test_predictor_crop_holds_context_when_the_model_was_trained_with_it():
+    """A tall box: the paper's framing pads its sides with zeros; a crop_context model sees the image there."""
+    from types import SimpleNamespace
+
+    from pfs_cli.model import ModelConfig
+    from pfs_cli.predict import Predictor
+
+    img = Image.new("RGB", (200, 200), (90, 150, 210))
+    box = (80, 40, 40, 120)
+    tight = Predictor.crops(SimpleNamespace(config=ModelConfig(crop_context=0.0)), [img], [box])[0].numpy()
+    context = Predictor.crops(SimpleNamespace(config=ModelConfig(crop_context=1.125)), [img], [box])[0].numpy()
+    assert tight.shape == context.shape == (3, 128, 128)
+    assert tight[:, :, :20].max() == 0 and tight[:, 60, 64] == pytest.approx([90 / 255, 150 / 255, 210 / 255])
+    assert context.min() == pytest.approx(90 / 255)  # no padding: the square lies inside the image
+    with pytest.raises(ValueError, match="crop_context"):
+        ModelConfig(crop_context=0.5)
 
 
 def test_virtual_camera_turns_the_optical_axis_onto_the_ray():

@@ -82,6 +82,11 @@ class ModelConfig:
     resnet_width: int = 32
     # Side of the square query crop, pixels (224 in the paper).
     image_size_px: int = 128
+    # Framing of the query crop around a box (pfs_cli.camera.network_crop_box). 0: the box itself,
+    # resize-and-pad with zero padding (the paper; converted checkpoints). s > 0: the square box of
+    # side s x the box's longer side, same centre, so the crop holds context around the object as
+    # pfs training composes it (AugmentConfig.box_scale, whose mean is 1.125).
+    crop_context: float = 0.0
     # Side of each square rendered view, pixels (224 in the paper).
     view_size_px: int = 64
     # Per-view camera azimuths, degrees, pfs-v1 convention (pfs_cli.pose), in input order.
@@ -143,6 +148,8 @@ class ModelConfig:
         if self.match_size_px < 32 or self.match_grid < 1:
             raise ValueError(f"match_size_px must be >= 32 and match_grid >= 1, got {self.match_size_px}, "
                              f"{self.match_grid}")
+        if not (self.crop_context == 0.0 or 1.0 <= self.crop_context <= 3.0):
+            raise ValueError(f"model config crop_context must be 0 or in [1, 3], got {self.crop_context}")
         if not self.match_skip_sigma_deg > 0:
             raise ValueError(f"match_skip_sigma_deg must be positive, got {self.match_skip_sigma_deg}")
 
