@@ -289,6 +289,41 @@ def test_grouped_samples_share_mesh_shift_and_flip(tiny_cache):
     assert half[0]["image"].shape == (3, 64, 64) and np.isfinite(half[0]["image"]).all()
 
 
+def test_low_resolution_crops_lose_detail_but_keep_geometry(tiny_cache):
+    """lowres_prob shrinks and re-enlarges the crop: the same sample (same key, same draws before it)
+    keeps its label and size, and has less fine detail; with the default 0 nothing is drawn for it."""
+    from pfs_cli.data.dataset import AugmentConfig, SampleDataset, cache_items
+    from pfs_cli.model import ModelConfig
+
+    d, man = tiny_cache
+    mc = ModelConfig(resnet_width=8, image_size_px=64, view_size_px=32, **TINY_MODEL)
+    items = cache_items(d / "cache", [man])
+
+    def detail(x):  # mean absolute difference of neighbouring pixels
+        return float(np.abs(np.diff(x, axis=1)).mean() + np.abs(np.diff(x, axis=2)).mean())
+
+    plain = dict(realism=2.0, blur_prob=0.0, colour_jitter=0.0, clutter_prob=0.0, occluder_prob=0.0, grey_prob=0.0,
+                 noise_std_max=0.0)
+    sharp = SampleDataset(items, mc, AugmentConfig(**plain), seed=4, length=16)
+    small = SampleDataset(items, mc, AugmentConfig(**plain, lowres_prob=1.0, lowres_side_px=(16.0, 20.0)), seed=4,
+                          length=16)
+    for k in range(6):
+        a, b = sharp[k], small[k]
+        assert b["image"].shape == a["image"].shape
+        np.testing.assert_array_equal(a["angles_deg"], b["angles_deg"])
+        assert detail(b["image"]) < 0.8 * detail(a["image"])
+    off = SampleDataset(items, mc, AugmentConfig(**plain, lowres_prob=0.0, lowres_side_px=(16.0, 20.0)), seed=4)
+    np.testing.assert_array_equal(off[2]["image"], sharp[2]["image"])
+
+
+def test_the_model_declares_the_crop_framing_it_was_trained_on():
+    assert TrainConfig().model_config(64).crop_context == pytest.approx(1.125)  # mean of box_scale (0.95, 1.3)
+    assert TrainConfig(augment={"box_scale": [1.0, 1.0]}).model_config(64).crop_context == 1.0
+    assert TrainConfig(model_overrides={"crop_context": 0.0}).model_config(64).crop_context == 0.0
+    with pytest.raises(TrainError, match="crop_context"):
+        TrainConfig(model_overrides={"crop_context": 0.5}).model_config(64)
+
+
 def test_init_from_a_model_with_fewer_views_grows_them(tmp_path):
     """A checkpoint of the paper's 12 views initialises a model with 6 more views at elevation 60:
     old columns land in their new places, new ones start neutral, so the 12 shared views give the same

@@ -22,8 +22,8 @@ All four are checked against fresh renders in tests/test_cache.py.
 Curriculum (``realism``, NOTES.md: the appearance gap between queries and grey views is the
 obstacle): level 0 = the grey query (the views' style) on black; 1 = the grey query tinted, on
 procedural backgrounds; 2 = the colour render (random material and lights) on procedural /
-image backgrounds with clutter and occluders, colour jitter, blur, grey-scale. A fractional
-level mixes the two neighbours (1.3 = 70% level 1, 30% level 2).
+image backgrounds with clutter and occluders, low resolution, colour jitter, blur, grey-scale.
+A fractional level mixes the two neighbours (1.3 = 70% level 1, 30% level 2).
 """
 
 from __future__ import annotations
@@ -58,9 +58,16 @@ class AugmentConfig:
     colour_jitter: float = 0.3
     blur_prob: float = 0.25
     grey_prob: float = 0.1
+    # Level 2 only: Gaussian pixel noise, its standard deviation uniform in [0, this] (0-255 scale).
+    noise_std_max: float = 6.0
     # Level 2 only: probability of clutter behind (other renders) and of an occluder in front.
     clutter_prob: float = 0.5
     occluder_prob: float = 0.3
+    # Level 2 only: probability that the crop is seen at low resolution, as a small object in a photo
+    # is (LM-O's crops are 50-165 px, median 70): the crop is shrunk to a side drawn log-uniformly in
+    # lowres_side_px, then enlarged back (both bilinear, as pfs_cli.images.resize_and_pad enlarges).
+    lowres_prob: float = 0.0
+    lowres_side_px: tuple[float, float] = (40.0, 112.0)
     # Compose at this share of the cached render's size (0.5: 4x fewer pixels to composite; for a
     # matcher that sees the crop at the 64 px view size). 1 = full size.
     compose_scale: float = 1.0
@@ -363,12 +370,17 @@ class SampleDataset:
         crop_box = (x + w / 2 + dx - side / 2, y + h / 2 + dy - side / 2, side, side)
         crop = resize_and_pad(Image.fromarray(np.ascontiguousarray(img)), crop_box, self.mc.image_size_px)
         if level == 2:
+            if self.aug.lowres_prob > 0 and rng.random() < self.aug.lowres_prob:  # no draw when off
+                lo, hi = self.aug.lowres_side_px
+                side = int(round(math.exp(rng.uniform(math.log(lo), math.log(hi)))))
+                if side < crop.width:
+                    crop = crop.resize((side, side), Image.BILINEAR).resize(crop.size, Image.BILINEAR)
             if rng.random() < self.aug.blur_prob:
                 crop = crop.filter(ImageFilter.GaussianBlur(radius=float(rng.uniform(0.3, 1.5))))
             arr = _colour_jitter(np.asarray(crop), rng, self.aug.colour_jitter)
             if rng.random() < self.aug.grey_prob:
                 arr = np.repeat(arr.mean(axis=2, keepdims=True), 3, axis=2).astype(np.uint8)
-            arr = (arr + rng.normal(0, rng.uniform(0, 6), arr.shape)).clip(0, 255).astype(np.uint8)
+            arr = (arr + rng.normal(0, rng.uniform(0, self.aug.noise_std_max), arr.shape)).clip(0, 255).astype(np.uint8)
         else:
             arr = np.asarray(crop)
         out = {"image": np.ascontiguousarray(arr.transpose(2, 0, 1), dtype=np.float32) / 255.0}
