@@ -737,6 +737,8 @@ def run_bop_eval(
         "method": method_name,
         "weights": getattr(predictor, "weights_id", None),
         "tta": getattr(predictor, "tta", None),
+        "tta_passes": getattr(predictor, "tta_passes", None),
+        "crop_context": getattr(getattr(predictor, "config", None), "crop_context", None),
         "filter": {"objects": ds.eval_obj_ids, "min_visib": ds.min_visib},
         "box_source": ds.box_source,
         "frame": "egocentric R_obj2cam of the model file's frame (OpenCV camera); t in model units (mm)",
@@ -753,6 +755,7 @@ def run_bop_eval(
             else "an extra predictor, same instances",
             "weights": getattr(m.predictor, "weights_id", None),
             "tta": getattr(m.predictor, "tta", None),
+            "tta_passes": getattr(m.predictor, "tta_passes", None),
             **method_summaries[m.name],
         }
     if out_dir is None:

@@ -271,15 +271,22 @@ WeightsOpt = Annotated[
     Optional[str], typer.Option("--weights", "-w", help="Shipped weights name or a .pt file (default: pfs-mv-default).")
 ]
 Bf16Opt = Annotated[bool, typer.Option("--bf16/--fp32", help="bfloat16 autocast on the CPU (faster; see benchmarks/).")]
-TtaOpt = Annotated[bool, typer.Option("--tta/--no-tta", help="Average 8 passes over shape azimuth shifts and mirrors "
-                                      "(more accurate: benchmarks/accuracy.md; 4x the view renders per mesh and "
-                                      "about 2x slower in a folder run: benchmarks/speed.md).")]
+TtaOpt = Annotated[bool, typer.Option("--tta/--no-tta", help="Average passes over shape azimuth shifts and mirrors "
+                                      "(more accurate: benchmarks/accuracy.md; with 8 passes 4x the view renders per "
+                                      "mesh and about 2x slower in a folder run: benchmarks/speed.md).")]
+TtaPassesOpt = Annotated[int, typer.Option("--tta-passes", help="Test-time passes with --tta: 8 (shifts 0/15/30/45 x "
+                                           "mirror), 4 (shifts 0/30 x mirror), 2 (shifts 0/30: a quarter of the "
+                                           "shape-side work of 8) or 1 (= --no-tta).")]
 
 
-def _predictor(weights, bf16, batch_size=32, tta=True):
+def _predictor(weights, bf16, batch_size=32, tta=True, tta_passes=8):
+    from .errors import PfsError
+    from .model.decode import TTA_PASS_COUNTS
     from .predict import Predictor
 
-    p = Predictor(weights, bf16=bf16, batch_size=batch_size, tta=tta)
+    if tta_passes not in TTA_PASS_COUNTS:
+        raise PfsError(f"--tta-passes {tta_passes}: must be one of {', '.join(map(str, TTA_PASS_COUNTS))}")
+    p = Predictor(weights, bf16=bf16, batch_size=batch_size, tta=tta_passes if tta else False)
     if not p.trained:
         print(f"warning: weights {p.weights_id['name']} are {p.weights_id['kind']}: the poses are not meaningful",
               file=sys.stderr)
@@ -295,6 +302,7 @@ def embed_shape_cmd(
     up: UpOpt = "y",
     bf16: Bf16Opt = False,
     tta: TtaOpt = True,
+    tta_passes: TtaPassesOpt = 8,
     as_json: JsonOpt = False,
 ):
     """Encode a mesh once (views or points) and save its shape embedding, for many predictions."""
@@ -307,7 +315,7 @@ def embed_shape_cmd(
         from .embedding import EmbeddingError
 
         raise EmbeddingError(f"{out}: embedding files end in .npz; choose an .npz output path")
-    predictor = _predictor(weights, bf16, tta=tta)
+    predictor = _predictor(weights, bf16, tta=tta, tta_passes=tta_passes)
     t0 = time.perf_counter()
     mesh = load_mesh(mesh_path, up=up)
     emb = predictor.embed_mesh(mesh)
@@ -384,6 +392,7 @@ def predict_cmd(
     batch_size: Annotated[int, typer.Option(help="Images per forward pass.")] = 32,
     bf16: Bf16Opt = False,
     tta: TtaOpt = True,
+    tta_passes: TtaPassesOpt = 8,
     as_json: JsonOpt = False,
 ):
     """Estimate the object's pose in a photo or a folder of photos."""
@@ -415,7 +424,7 @@ def predict_cmd(
             fixed = _four(bbox, "--bbox")
             box_for = lambda f: (fixed, "given")  # noqa: E731
     intr_for = _intrinsics_option(intrinsics)
-    predictor = _predictor(weights, bf16, batch_size, tta)
+    predictor = _predictor(weights, bf16, batch_size, tta, tta_passes)
     t0 = time.perf_counter()
     if is_embedding_path(shape):
         emb = load_embedding(shape)
@@ -548,6 +557,7 @@ def eval_bop_cmd(
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Folder for report.json, report.md and the plots.")] = None,
     bf16: Bf16Opt = False,
     tta: TtaOpt = True,
+    tta_passes: TtaPassesOpt = 8,
     as_json: JsonOpt = False,
 ):
     """Accuracy on a BOP-format dataset (real photos, ground-truth poses): Acc_pi/6, MedErr, ADD(-S)-0.1d."""
@@ -564,8 +574,8 @@ def eval_bop_cmd(
             raise PfsError(f"--objects {objects!r}: expected comma-separated integers") from None
     if not 0.0 <= min_visib <= 1.0:
         raise PfsError(f"--min-visib {min_visib}: must be in [0, 1]")
-    predictor = _predictor(weights, bf16, tta=tta)
-    extra = {"baseline": _predictor(baseline_weights, bf16, tta=tta)} if baseline_weights else None
+    predictor = _predictor(weights, bf16, tta=tta, tta_passes=tta_passes)
+    extra = {"baseline": _predictor(baseline_weights, bf16, tta=tta, tta_passes=tta_passes)} if baseline_weights else None
     console = _console()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=console, transient=True, disable=not sys.stderr.isatty()) as bar:
@@ -750,15 +760,20 @@ def eval_synthetic_cmd(
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Folder for report.json and report.md.")] = None,
     limit: Annotated[Optional[int], typer.Option(help="Only the first N samples.")] = None,
     tta: TtaOpt = True,
+    tta_passes: TtaPassesOpt = 8,
     bf16: Bf16Opt = False,
     as_json: JsonOpt = False,
 ):
     """Acc_pi/6 and MedErr on a synthetic test set of held-out meshes, per category and mean."""
+    from .errors import PfsError
+    from .model.decode import TTA_PASS_COUNTS, tta_transforms
     from .synthetic_eval import evaluate_synthetic
     from .weights import DEFAULT_WEIGHTS_NAME
 
+    if tta_passes not in TTA_PASS_COUNTS:
+        raise PfsError(f"--tta-passes {tta_passes}: must be one of {', '.join(map(str, TTA_PASS_COUNTS))}")
     rep = evaluate_synthetic(weights or DEFAULT_WEIGHTS_NAME, testset, out_dir=out, bf16=bf16, limit=limit,
-                             random_shape=random_shape, tta=tta)
+                             random_shape=random_shape, tta=list(tta_transforms(tta_passes)) if tta else False)
     if as_json:
         print(json.dumps(rep))
     else:

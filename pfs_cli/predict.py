@@ -57,7 +57,7 @@ class Predictor:
     """Weights loaded once; ``embed_mesh`` then ``predict`` as often as needed."""
 
     def __init__(self, weights: str | None = None, device: str = "cpu", bf16: bool = False, batch_size: int = 32,
-                 tta: bool = True):
+                 tta: bool | int = True):
         from .weights import load_weights
 
         t0 = time.perf_counter()
@@ -71,8 +71,14 @@ class Predictor:
         self.bf16 = bool(bf16)
         self.batch_size = int(batch_size)
         # Test-time augmentation (encoder 'mv'): the shape embedded under the azimuth shifts and mirrors of
-        # pfs_cli.model.decode.TTA_TRANSFORMS; predict averages the passes (benchmarks/accuracy.md).
-        self.tta = bool(tta) and self.config.encoder == "mv"
+        # pfs_cli.model.decode.tta_transforms; predict averages the passes (benchmarks/accuracy.md).
+        # ``tta``: True = 8 passes, False = 1, or a pass count (1, 2, 4, 8).
+        passes = 8 if tta is True else 1 if tta is False else int(tta)
+        from .model.decode import tta_transforms
+
+        tta_transforms(passes)  # a bad count fails here, before any work
+        self.tta_passes = passes if self.config.encoder == "mv" else 1
+        self.tta = self.tta_passes > 1
         self._renderer = None
         self.load_seconds = time.perf_counter() - t0
 
@@ -89,14 +95,13 @@ class Predictor:
         """Render the views (or sample points) of a loaded Mesh and encode them once."""
         import torch
 
-        from .model.decode import TTA_TRANSFORMS
-
         cfg = self.config
         feature = None
         meta = embedding_meta(mesh, self.weights_id, cfg)
         if cfg.encoder == "mv" and self.tta:
-            x = self._tta_views(mesh)
-            meta["tta"] = [[s, f] for s, f in TTA_TRANSFORMS]
+            transforms = self.transforms
+            x = self._tta_views(mesh, transforms)
+            meta["tta"] = [[s, f] for s, f in transforms]
         elif cfg.encoder == "mv":
             vps = [Viewpoint(a, e, 0.0) for a, e in zip(cfg.view_azimuths_deg, cfg.view_elevations_deg)]
             views = self.renderer.render_view_list(mesh, vps, cfg.view_size_px, style="grey", tight=True)
@@ -109,23 +114,30 @@ class Predictor:
             feature = feature if "tta" in meta else feature[0]
         return ShapeEmbedding(feature, meta, mesh=mesh)
 
-    def _tta_views(self, mesh):
+    @property
+    def transforms(self) -> tuple:
+        """The (shift_deg, flip) transforms of this predictor's passes; row 0 is the plain shape."""
+        from .model.decode import tta_transforms
+
+        return tta_transforms(self.tta_passes)
+
+    def _tta_views(self, mesh, transforms):
         """Views [T, V, 3, S, S] of the shape under each TTA transform, selected from one grid of renders
-        (its azimuth step: the largest that holds every view under every shift; 15 deg for shifts of 15)."""
+        (its azimuth step: the largest that holds every view under every shift; 15 deg for shifts of 15,
+        30 for shifts 0/30, where the grid has half the renders)."""
         import torch
 
         from .data.dataset import select_views
-        from .model.decode import TTA_TRANSFORMS
 
         cfg = self.config
-        step = float(tta_grid_step_deg(cfg.view_azimuths_deg, [s for s, _ in TTA_TRANSFORMS]))
+        step = float(tta_grid_step_deg(cfg.view_azimuths_deg, [s for s, _ in transforms]))
         elevations = sorted(set(cfg.view_elevations_deg))
         azimuths = [k * step for k in range(int(360 / step))]
         vps = [Viewpoint(a, e, 0.0) for e in elevations for a in azimuths]
         grid = self.renderer.render_view_list(mesh, vps, cfg.view_size_px, style="grey", tight=True)
         grid = grid.reshape(len(elevations), len(azimuths), *grid.shape[1:])
         sets = [select_views(grid, step, elevations, cfg.view_azimuths_deg, cfg.view_elevations_deg,
-                             int(round(s / step)), f) for s, f in TTA_TRANSFORMS]
+                             int(round(s / step)), f) for s, f in transforms]
         return torch.from_numpy(np.stack(sets)).permute(0, 1, 4, 2, 3).float().div_(255.0).contiguous()
 
     def check_embedding(self, emb: ShapeEmbedding, source: str = "embedding") -> None:
@@ -184,10 +196,11 @@ class Predictor:
         transforms = [(0.0, False)]
         if embedding.feature is not None:
             f = torch.from_numpy(np.atleast_2d(embedding.feature)).to(self.device)
-            transforms = [tuple(t) for t in embedding.meta.get("tta", [[0.0, False]])]
-            if not self.tta:  # row 0 is always the untransformed shape
-                transforms = transforms[:1]
-            feats = [f[i] for i in range(len(transforms))]
+            held = [(float(sh), bool(fl)) for sh, fl in embedding.meta.get("tta", [[0.0, False]])]
+            # the rows of this predictor's passes that the embedding holds (row 0, the plain shape, always)
+            rows = [i for i, t in enumerate(held) if t in set(self.transforms)] or [0]
+            transforms = [held[i] for i in rows]
+            feats = [f[i] for i in rows]
         decoded_all = []
         for s in range(0, len(images), self.batch_size):
             x = self.crops(images[s : s + self.batch_size], bboxes_xywh[s : s + self.batch_size]).to(self.device)

@@ -214,10 +214,10 @@ def test_wrong_weights_files_are_refused_with_one_line(tmp_path, weights, horse_
         assert res.returncode == 1 and len(res.stderr.strip().splitlines()) == 1 and fragment in res.stderr, res.stderr
 
 
-def test_tta_views_are_the_shifted_and_mirrored_shapes(weights, horse_path, monkeypatch):
+def test_tta_views_are_the_shifted_and_mirrored_shapes(weights, horse_path):
     """Transform (0, no mirror) gives exactly the plain views; (s, mirror) gives, for the view at
     azimuth a, the render at -a - s mirrored; (s, no mirror) the render at a - s (real renders).
-    Checked for the default transforms and for a set with 15 deg shifts and mirrors."""
+    Checked for the default transforms, the 2-pass set and a set with 15 deg shifts and mirrors."""
     from pfs_cli.mesh import load_mesh
     from pfs_cli.model import decode
     from pfs_cli.pose import Viewpoint
@@ -229,9 +229,9 @@ def test_tta_views_are_the_shifted_and_mirrored_shapes(weights, horse_path, monk
     to_u8 = lambda t: (t.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)  # noqa: E731
     plain = p.renderer.render_view_list(mesh, [Viewpoint(a, e, 0) for a, e in zip(cfg.view_azimuths_deg,
                                                                                   cfg.view_elevations_deg)], 32)
-    for transforms in (decode.TTA_TRANSFORMS, ((0.0, False), (15.0, False), (0.0, True), (45.0, True))):
-        monkeypatch.setattr(decode, "TTA_TRANSFORMS", transforms)
-        x = p._tta_views(mesh)
+    for transforms in (decode.TTA_TRANSFORMS, decode.tta_transforms(2),
+                       ((0.0, False), (15.0, False), (0.0, True), (45.0, True))):
+        x = p._tta_views(mesh, transforms)
         assert x.shape == (len(transforms), 12, 3, 32, 32)
         assert transforms[0] == (0.0, False)
         assert all(np.array_equal(to_u8(x[0, v]), plain[v]) for v in range(12))
@@ -273,6 +273,32 @@ def test_tta_embedding_holds_a_row_per_transform_and_no_tta_uses_the_first(tmp_p
     bad = save_embedding(e8, tmp_path / "bad.npz")
     res = run("predict", photo, bad, "--weights", weights["a"])
     assert res.exit_code == 1 and "test-time transforms" in res.output and "Traceback" not in res.output
+
+
+def test_fewer_tta_passes_use_their_rows_of_an_embedding(tmp_path, weights, horse_path):
+    """--tta-passes 2 embeds shifts 0/30 only; an 8-pass embedding serves it with those two rows, to the
+    same result; a pass count that is not offered is one line."""
+    from pfs_cli.embedding import load_embedding
+    from pfs_cli.model.decode import TTA_TRANSFORMS, tta_transforms
+
+    assert tta_transforms(2) == ((0.0, False), (30.0, False)) and tta_transforms(1) == ((0.0, False),)
+    assert set(tta_transforms(4)) <= set(TTA_TRANSFORMS) and len(set(tta_transforms(4))) == 4
+    e8, e2 = tmp_path / "e8.npz", tmp_path / "e2.npz"
+    assert run("embed-shape", horse_path, "--out", e8, "--weights", weights["a"]).exit_code == 0
+    info = json.loads(run("embed-shape", horse_path, "--out", e2, "--weights", weights["a"], "--tta-passes", 2,
+                          "--json").stdout)
+    assert info["tta_transforms"] == 2
+    f8, f2 = load_embedding(e8).feature, load_embedding(e2).feature
+    assert np.allclose(f2, f8[[0, 2]], atol=1e-5)  # rows (0, False) and (30, False) of the 8
+    photo = PHOTOS / "horse_02.jpg"
+    two = [json.loads(run("predict", photo, e, "--weights", weights["a"], "--tta-passes", 2, "--json").stdout)
+           for e in (e8, e2, horse_path)]
+    eight = json.loads(run("predict", photo, e8, "--weights", weights["a"], "--json").stdout)
+    assert two[0]["viewpoint"] == pytest.approx(two[1]["viewpoint"], abs=1e-3)
+    assert two[2]["viewpoint"] == pytest.approx(two[1]["viewpoint"], abs=1e-3)
+    assert eight["confidence"] != pytest.approx(two[0]["confidence"], abs=1e-6)  # other rows were averaged
+    res = run("predict", photo, e8, "--weights", weights["a"], "--tta-passes", 3)
+    assert res.exit_code == 1 and "--tta-passes 3" in res.output and "Traceback" not in res.output
 
 
 def test_tta_grid_step_is_the_largest_that_holds_every_shifted_view():
