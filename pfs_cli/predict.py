@@ -168,12 +168,18 @@ class Predictor:
     # -- images -----------------------------------------------------------------------------
     def crops(self, images, bboxes_xywh):
         """PIL images + boxes -> float tensor [B, 3, S, S] in [0, 1]: resize-and-pad of each box's
-        network crop region (``camera.network_crop_box``: the box, or a square around it)."""
+        network crop region (``camera.network_crop_box``: the box, or a square around it). A box that
+        is the whole image is cropped as it is: there is nothing around it, and a photo without a box
+        is taken to be framed on the object already."""
         import torch
 
         size, context = self.config.image_size_px, self.config.crop_context
-        arr = np.stack([np.asarray(resize_and_pad(im, network_crop_box(box, context), size))
-                        for im, box in zip(images, bboxes_xywh)])
+
+        def region(im, box):
+            whole = tuple(float(v) for v in box) == (0.0, 0.0, float(im.width), float(im.height))
+            return network_crop_box(box, 0.0 if whole else context)
+
+        arr = np.stack([np.asarray(resize_and_pad(im, region(im, box), size)) for im, box in zip(images, bboxes_xywh)])
         # NHWC bytes are already the channels_last layout: keep it (a plain permute is 3x slower in conv/BN)
         x = torch.from_numpy(arr).permute(0, 3, 1, 2).float().div_(255.0)
         return x.contiguous(memory_format=torch.channels_last)

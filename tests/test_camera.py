@@ -90,6 +90,9 @@ def test_predictor_crop_holds_context_when_the_model_was_trained_with_it():
     assert tight.shape == context.shape == (3, 128, 128)
     assert tight[:, :, :20].max() == 0 and tight[:, 60, 64] == pytest.approx([90 / 255, 150 / 255, 210 / 255])
     assert context.min() == pytest.approx(90 / 255)  # no padding: the square lies inside the image
+    whole = (0, 0, 200, 200)  # a photo without a box: taken as framed, no frame of zeros added around it
+    full = Predictor.crops(SimpleNamespace(config=ModelConfig(crop_context=1.125)), [img], [whole])[0].numpy()
+    assert full.min() == pytest.approx(90 / 255)
     with pytest.raises(ValueError, match="crop_context"):
         ModelConfig(crop_context=0.5)
 
