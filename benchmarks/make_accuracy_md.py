@@ -19,6 +19,8 @@ RES = ROOT / "benchmarks" / "results" / "accuracy"
 
 PAPER_LINEMOD_ADD = {"1": 7.5, "6": 15.4, "8": 18.6, "10": 100.0}  # ADD-0.1d without refinement (paper)
 NAMES = {"1": "ape", "6": "cat", "8": "driller", "10": "eggbox"}
+# The training stages of the shipped model, in turn (docs/TRAINING.md; each starts from the one before).
+STAGE_CONFIGS = ("match_pretrain.json", "mv_default.json", "mv_effnet.json", "mv_wide.json", "mv_lowres.json")
 
 
 def f(v, nd=1):
@@ -74,8 +76,8 @@ def main(out_dir: str) -> None:
          "Produced by `bash benchmarks/run_accuracy.sh WEIGHTS BASELINE TESTSET LMO OUT` and",
          "`python benchmarks/make_accuracy_md.py OUT` (this file and `results/accuracy/` are written by",
          "the second). Weights: `%s` (sha256 `%s`), trained by `pfs train --config` with, in turn,"
-         " `benchmarks/train_configs/match_pretrain.json`, `mv_default.json`, `mv_effnet.json` and `mv_wide.json`"
-         " (each starts from the one before);" % (w["name"], str(w["sha256"])[:16]),
+         " `benchmarks/train_configs/%s` (each starts from the one before);"
+         % (w["name"], str(w["sha256"])[:16], "`, `".join(STAGE_CONFIGS)),
          "Baseline: `benchmarks/train_configs/baseline.json`. Budgets and what was tried: [trials.md](trials.md).",
          "Test-time augmentation (`--tta`, the default of `pfs predict` and `pfs eval`: %s) is on unless a row "
          "says otherwise; it does not apply to the Baseline and PC models." % describe_tta(syn["mv"]), "",
@@ -113,7 +115,10 @@ def main(out_dir: str) -> None:
           "    --weights WEIGHTS --baseline-weights BASELINE --random-shape --out OUT", "```", "",
           f"{lmo['n_instances']} instances (visib_fract >= 0.8, ground-truth visible boxes, as the paper). "
           "Translation for ADD: estimated from the box, the intrinsics and the mesh (pfs predicts a rotation). "
-          "Eggbox (10) is symmetric: ADD-S and the symmetry-aware rotation error.", "",
+          "Eggbox (10) is symmetric: ADD-S and the symmetry-aware rotation error. "
+          + (f"The network crops the square of {lmo['crop_context']:g} x each box's longer side around its centre "
+             "(`crop_context`, the framing of the training crops; docs/CONVENTIONS.md)."
+             if lmo.get("crop_context") else "The network crops each box itself (resize-and-pad)."), "",
           "| object | n | Acc_pi/6 (%) | MedErr (deg) | ADD(-S)-0.1d (%) | paper ADD-0.1d, LINEMOD, no refinement |",
           "|---|---|---|---|---|---|"]
     for oid, r in lmo["per_object"].items():

@@ -58,7 +58,8 @@ def main(argv=None) -> int:
     metrics["lmo_dev"] = {"objects": [1, 6, 8, 10], "min_visib": 0.8, "box": "gt_visib",
                           "n_instances": lmo["n_instances"], "acc_pi6": lmo["acc_pi6"],
                           "median_err_deg": lmo["median_err_deg"], "add_01d": lmo["add_01d"],
-                          "tta": lmo.get("tta")}
+                          "tta": lmo.get("tta"), "tta_passes": lmo.get("tta_passes"),
+                          "crop_context": lmo.get("crop_context")}
     if a.note:
         metrics["note"] = a.note
     name = src_manifest["name"]
