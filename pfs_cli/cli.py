@@ -279,13 +279,18 @@ TtaPassesOpt = Annotated[int, typer.Option("--tta-passes", help="Test-time passe
                                            "shape-side work of 8) or 1 (= --no-tta).")]
 
 
-def _predictor(weights, bf16, batch_size=32, tta=True, tta_passes=8):
+def _check_tta_passes(tta_passes: int) -> None:
     from .errors import PfsError
     from .model.decode import TTA_PASS_COUNTS
-    from .predict import Predictor
 
     if tta_passes not in TTA_PASS_COUNTS:
         raise PfsError(f"--tta-passes {tta_passes}: must be one of {', '.join(map(str, TTA_PASS_COUNTS))}")
+
+
+def _predictor(weights, bf16, batch_size=32, tta=True, tta_passes=8):
+    from .predict import Predictor
+
+    _check_tta_passes(tta_passes)
     p = Predictor(weights, bf16=bf16, batch_size=batch_size, tta=tta_passes if tta else False)
     if not p.trained:
         print(f"warning: weights {p.weights_id['name']} are {p.weights_id['kind']}: the poses are not meaningful",
@@ -575,7 +580,9 @@ def eval_bop_cmd(
     if not 0.0 <= min_visib <= 1.0:
         raise PfsError(f"--min-visib {min_visib}: must be in [0, 1]")
     predictor = _predictor(weights, bf16, tta=tta, tta_passes=tta_passes)
-    extra = {"baseline": _predictor(baseline_weights, bf16, tta=tta, tta_passes=tta_passes)} if baseline_weights else None
+    extra = None
+    if baseline_weights:
+        extra = {"baseline": _predictor(baseline_weights, bf16, tta=tta, tta_passes=tta_passes)}
     console = _console()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=console, transient=True, disable=not sys.stderr.isatty()) as bar:
@@ -765,13 +772,11 @@ def eval_synthetic_cmd(
     as_json: JsonOpt = False,
 ):
     """Acc_pi/6 and MedErr on a synthetic test set of held-out meshes, per category and mean."""
-    from .errors import PfsError
-    from .model.decode import TTA_PASS_COUNTS, tta_transforms
+    from .model.decode import tta_transforms
     from .synthetic_eval import evaluate_synthetic
     from .weights import DEFAULT_WEIGHTS_NAME
 
-    if tta_passes not in TTA_PASS_COUNTS:
-        raise PfsError(f"--tta-passes {tta_passes}: must be one of {', '.join(map(str, TTA_PASS_COUNTS))}")
+    _check_tta_passes(tta_passes)
     rep = evaluate_synthetic(weights or DEFAULT_WEIGHTS_NAME, testset, out_dir=out, bf16=bf16, limit=limit,
                              random_shape=random_shape, tta=list(tta_transforms(tta_passes)) if tta else False)
     if as_json:

@@ -94,7 +94,7 @@ def test_predictor_crop_holds_context_when_the_model_was_trained_with_it():
     full = Predictor.crops(SimpleNamespace(config=ModelConfig(crop_context=1.125)), [img], [whole])[0].numpy()
     assert full.min() == pytest.approx(90 / 255)
     with pytest.raises(ValueError, match="crop_context"):
-        ModelConfig(crop_context=0.5)
+        ModelConfig(crop_context=0.2)
 
 
 def test_virtual_camera_turns_the_optical_axis_onto_the_ray():

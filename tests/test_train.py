@@ -302,8 +302,8 @@ def test_low_resolution_crops_lose_detail_but_keep_geometry(tiny_cache):
     def detail(x):  # mean absolute difference of neighbouring pixels
         return float(np.abs(np.diff(x, axis=1)).mean() + np.abs(np.diff(x, axis=2)).mean())
 
-    plain = dict(realism=2.0, blur_prob=0.0, colour_jitter=0.0, clutter_prob=0.0, occluder_prob=0.0, grey_prob=0.0,
-                 noise_std_max=0.0)
+    plain = {"realism": 2.0, "blur_prob": 0.0, "colour_jitter": 0.0, "clutter_prob": 0.0, "occluder_prob": 0.0,
+             "grey_prob": 0.0, "noise_std_max": 0.0}
     sharp = SampleDataset(items, mc, AugmentConfig(**plain), seed=4, length=16)
     small = SampleDataset(items, mc, AugmentConfig(**plain, lowres_prob=1.0, lowres_side_px=(16.0, 20.0)), seed=4,
                           length=16)
@@ -321,7 +321,7 @@ def test_the_model_declares_the_crop_framing_it_was_trained_on():
     assert TrainConfig(augment={"box_scale": [1.0, 1.0]}).model_config(64).crop_context == 1.0
     assert TrainConfig(model_overrides={"crop_context": 0.0}).model_config(64).crop_context == 0.0
     with pytest.raises(TrainError, match="crop_context"):
-        TrainConfig(model_overrides={"crop_context": 0.5}).model_config(64)
+        TrainConfig(model_overrides={"crop_context": 0.2}).model_config(64)
 
 
 def test_init_from_a_model_with_fewer_views_grows_them(tmp_path):

@@ -372,7 +372,7 @@ class SampleDataset:
         if level == 2:
             if self.aug.lowres_prob > 0 and rng.random() < self.aug.lowres_prob:  # no draw when off
                 lo, hi = self.aug.lowres_side_px
-                side = int(round(math.exp(rng.uniform(math.log(lo), math.log(hi)))))
+                side = round(math.exp(rng.uniform(math.log(lo), math.log(hi))))
                 if side < crop.width:
                     crop = crop.resize((side, side), Image.BILINEAR).resize(crop.size, Image.BILINEAR)
             if rng.random() < self.aug.blur_prob:
@@ -380,7 +380,8 @@ class SampleDataset:
             arr = _colour_jitter(np.asarray(crop), rng, self.aug.colour_jitter)
             if rng.random() < self.aug.grey_prob:
                 arr = np.repeat(arr.mean(axis=2, keepdims=True), 3, axis=2).astype(np.uint8)
-            arr = (arr + rng.normal(0, rng.uniform(0, self.aug.noise_std_max), arr.shape)).clip(0, 255).astype(np.uint8)
+            noise = rng.normal(0, rng.uniform(0, self.aug.noise_std_max), arr.shape)
+            arr = (arr + noise).clip(0, 255).astype(np.uint8)
         else:
             arr = np.asarray(crop)
         out = {"image": np.ascontiguousarray(arr.transpose(2, 0, 1), dtype=np.float32) / 255.0}

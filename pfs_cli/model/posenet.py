@@ -148,8 +148,8 @@ class ModelConfig:
         if self.match_size_px < 32 or self.match_grid < 1:
             raise ValueError(f"match_size_px must be >= 32 and match_grid >= 1, got {self.match_size_px}, "
                              f"{self.match_grid}")
-        if not (self.crop_context == 0.0 or 1.0 <= self.crop_context <= 3.0):
-            raise ValueError(f"model config crop_context must be 0 or in [1, 3], got {self.crop_context}")
+        if not (self.crop_context == 0.0 or 0.5 <= self.crop_context <= 3.0):
+            raise ValueError(f"model config crop_context must be 0 or in [0.5, 3], got {self.crop_context}")
         if not self.match_skip_sigma_deg > 0:
             raise ValueError(f"match_skip_sigma_deg must be positive, got {self.match_skip_sigma_deg}")
 
