@@ -73,11 +73,12 @@ class Predictor:
         # Test-time augmentation (encoder 'mv'): the shape embedded under the azimuth shifts and mirrors of
         # pfs_cli.model.decode.tta_transforms; predict averages the passes (benchmarks/accuracy.md).
         # ``tta``: True = 8 passes, False = 1, or a pass count (1, 2, 4, 8).
-        passes = 8 if tta is True else 1 if tta is False else int(tta)
         from .model.decode import tta_transforms
 
-        tta_transforms(passes)  # a bad count fails here, before any work
+        passes = 8 if tta is True else 1 if tta is False else int(tta)
         self.tta_passes = passes if self.config.encoder == "mv" else 1
+        # the (shift_deg, flip) transforms of these passes, row 0 the plain shape; a bad count fails here
+        self.transforms = tta_transforms(passes)[: self.tta_passes]
         self.tta = self.tta_passes > 1
         self._renderer = None
         self.load_seconds = time.perf_counter() - t0
@@ -113,13 +114,6 @@ class Predictor:
                 feature = self.model.encode_shape(x.to(self.device)).float().cpu().numpy()
             feature = feature if "tta" in meta else feature[0]
         return ShapeEmbedding(feature, meta, mesh=mesh)
-
-    @property
-    def transforms(self) -> tuple:
-        """The (shift_deg, flip) transforms of this predictor's passes; row 0 is the plain shape."""
-        from .model.decode import tta_transforms
-
-        return tta_transforms(self.tta_passes)
 
     def _tta_views(self, mesh, transforms):
         """Views [T, V, 3, S, S] of the shape under each TTA transform, selected from one grid of renders
@@ -204,7 +198,8 @@ class Predictor:
             f = torch.from_numpy(np.atleast_2d(embedding.feature)).to(self.device)
             held = [(float(sh), bool(fl)) for sh, fl in embedding.meta.get("tta", [[0.0, False]])]
             # the rows of this predictor's passes that the embedding holds (row 0, the plain shape, always)
-            rows = [i for i, t in enumerate(held) if t in set(self.transforms)] or [0]
+            wanted = set(self.transforms)
+            rows = [i for i, t in enumerate(held) if t in wanted] or [0]
             transforms = [held[i] for i in rows]
             feats = [f[i] for i in rows]
         decoded_all = []
