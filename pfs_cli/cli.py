@@ -692,6 +692,10 @@ def data_build_cache_cmd(
         "--view-elevations=-30,0,30,60 for a negative first one (default 0,30; with --wide -30,0,30,60).")] = None,
     wide: Annotated[bool, typer.Option("--wide", help="Query viewpoints spread to top-down and tilted photos, "
                                        "views at four elevations (CacheConfig.wide; the shipped model's cache).")] = False,
+    seed: Annotated[int, typer.Option(help="Seed of the query renders (another seed: other queries of the same "
+                                      "meshes, e.g. a second cache to train on beside the first).")] = 0,
+    photo_light: Annotated[float, typer.Option("--photo-light", help="Share of the queries lit like a photo "
+                                               "(one strong key light, highlights), 0-1.")] = 0.0,
     limit: Annotated[Optional[int], typer.Option(help="At most this many meshes.")] = None,
     retry_failed: Annotated[bool, typer.Option("--retry-failed", help="Try the meshes that failed before again.")] = False,
 ):
@@ -699,7 +703,8 @@ def data_build_cache_cmd(
     from .data.cache import CacheConfig, build_cache
     from .errors import PfsError
 
-    kw = {"view_size_px": view_size, "view_az_step_deg": view_az_step, "n_queries": queries}
+    kw = {"view_size_px": view_size, "view_az_step_deg": view_az_step, "n_queries": queries, "seed": seed,
+          "photo_light_prob": photo_light}
     if view_elevations is not None:
         kw["view_elevations_deg"] = _parse_elevations(view_elevations)
     try:

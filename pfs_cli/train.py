@@ -46,6 +46,9 @@ class TrainConfig:
 
     # Sample cache folder (built by pfs_cli.data.cache.build_cache).
     cache_dir: str = "/work/cache/pfs/cache"
+    # More caches of the same meshes and view grid (other seeds / query renders) whose train-split meshes
+    # are added to the training items: more distinct queries per mesh. Validation uses cache_dir only.
+    extra_cache_dirs: list[str] = field(default_factory=list)
     # Corpus manifests (JSON) whose meshes are used; splits pick from them.
     manifests: list[str] = field(default_factory=list)
     # Manifest splits used for training / for validation (held-out shapes).
@@ -262,6 +265,18 @@ def _collate(batch):
     return out
 
 
+# CacheConfig fields the training samples of every cache must share: the dataset indexes all view grids
+# with the first cache's geometry.
+_GRID_FIELDS = ("view_size_px", "view_az_step_deg", "view_elevations_deg")
+
+
+def _check_same_grid(cc, other, other_dir: str, cache_dir: str) -> None:
+    for f in _GRID_FIELDS:
+        if getattr(cc, f) != getattr(other, f):
+            raise TrainError(f"extra_cache_dirs: {other_dir} has {f} {getattr(other, f)}, {cache_dir} has "
+                             f"{getattr(cc, f)}; the caches must share the view grid")
+
+
 def make_datasets(cfg: TrainConfig, model_config):
     from pfs_cli.data.cache import load_cache_config
     from pfs_cli.data.dataset import AugmentConfig, SampleDataset, cache_items
@@ -276,6 +291,12 @@ def make_datasets(cfg: TrainConfig, model_config):
     train_items = cache_items(cfg.cache_dir, cfg.manifests, tuple(cfg.train_splits))
     if not train_items:
         raise TrainError(f"{cfg.cache_dir}: no cached meshes in splits {cfg.train_splits}; build the cache first")
+    for extra in cfg.extra_cache_dirs:
+        _check_same_grid(cc, load_cache_config(extra), extra, cfg.cache_dir)
+        more = cache_items(extra, cfg.manifests, tuple(cfg.train_splits))
+        if not more:
+            raise TrainError(f"{extra}: no cached meshes in splits {cfg.train_splits}; build the cache first")
+        train_items += more
     train_ds = SampleDataset(train_items, model_config, aug, seed=cfg.seed, length=cfg.steps * cfg.batch_size,
                              cache_config=cc, group_size=cfg.group_size)
     val_ds = None
@@ -727,7 +748,7 @@ def export_run_weights(model, cfg: TrainConfig, summary: dict) -> Path:
 
     name = cfg.export_name or f"pfs-{cfg.encoder}-{Path(cfg.run_dir).name}"
     prov = {"kind": "trained", "trainer": "pfs_cli.train", "data": {"cache_dir": cfg.cache_dir,
-            "manifests": cfg.manifests, "train_splits": cfg.train_splits}, "command": " ".join(sys.argv),
+            "extra_cache_dirs": cfg.extra_cache_dirs, "manifests": cfg.manifests, "train_splits": cfg.train_splits}, "command": " ".join(sys.argv),
             "seed": cfg.seed, "steps": summary["step"], "batch_size": cfg.batch_size, "bf16": cfg.bf16,
             "world_size": summary["world_size"], "train_config": cfg.to_dict(),
             "date": time.strftime("%Y-%m-%d")}

@@ -300,3 +300,30 @@ def test_an_interrupted_rerender_is_refused_until_run_again(tmp_path):
     rep = rerender_view_grid(cache, [man], (0.0, 30.0, 60.0))
     assert rep["rerendered"] == 1  # procedural-0 was done before the stop
     assert load_cache_config(cache).view_elevations_deg == (0.0, 30.0, 60.0)
+
+
+def test_photo_lighting_changes_only_the_light_and_keeps_older_caches_digest(tmp_path):
+    # the shipped model's cache (cache16) was built before photo_light_prob existed; at 0 the field is
+    # left out, so its recorded digest still matches
+    assert "photo_light_prob" not in CacheConfig.wide(view_size_px=64, n_queries=16).to_dict()
+    assert CacheConfig.wide(view_size_px=64, n_queries=16).digest() == "1eaf0b50b10013e8"
+    assert CacheConfig.from_dict(CacheConfig(photo_light_prob=0.5).to_dict()).photo_light_prob == 0.5
+    with pytest.raises(ValueError, match="photo_light_prob"):
+        CacheConfig(photo_light_prob=1.5)
+
+    from pfs_cli.data.cache import render_mesh_samples
+
+    from pfs_cli.data.corpora import load_manifests
+
+    entry = dataclasses.asdict(load_manifests([_procedural_manifest(tmp_path, 1)])[0])
+    plain = render_mesh_samples(entry, CFG)
+    photo = render_mesh_samples(entry, dataclasses.replace(CFG, photo_light_prob=1.0))
+    assert all(k.endswith("+photo") for k in json.loads(str(photo["meta"]))["appearance"])
+    assert not any("+photo" in k for k in json.loads(str(plain["meta"]))["appearance"])
+    # the first query draws its viewpoint, framing and appearance before the light: same geometry
+    np.testing.assert_array_equal(plain["q_viewpoints"][0], photo["q_viewpoints"][0])
+    np.testing.assert_array_equal(plain["q0_mask"], photo["q0_mask"])
+    m = plain["q0_mask"]
+    assert m.sum() > 50
+    a, b = plain["q0_color"][m].astype(float), photo["q0_color"][m].astype(float)
+    assert np.abs(a - b).mean() > 5.0  # lit differently

@@ -25,6 +25,13 @@ def test_corpora_cache_train_and_synthetic_eval(tmp_path):
     man.write_text(json.dumps({**json.loads(man.read_text()), "entries": entries}))
     pfs("data", "build-cache", man, "--out", tmp_path / "cache", "--workers", 0, "--view-size", 32, "--queries", 4,
         "--splits", "train,val")
+    # a second cache of other queries of the same meshes (for extra_cache_dirs), half of them lit like a photo
+    pfs("data", "build-cache", man, "--out", tmp_path / "cache2", "--workers", 0, "--view-size", 32, "--queries", 4,
+        "--splits", "train", "--seed", 1, "--photo-light", 0.5, "--limit", 1)
+    rec = json.loads((tmp_path / "cache2" / "cache.json").read_text())["config"]
+    assert rec["seed"] == 1 and rec["photo_light_prob"] == 0.5
+    bad_light = pfs("data", "build-cache", man, "--out", tmp_path / "cache3", "--photo-light", 2, ok=False)
+    assert bad_light.returncode == 1 and "photo_light_prob" in bad_light.stderr and "Traceback" not in bad_light.stderr
     cfg = {"cache_dir": str(tmp_path / "cache"), "manifests": [str(man)], "run_dir": str(tmp_path / "run"),
            "encoder": "mv", "fusion": "match", "aux_match_weight": 1.0, "resnet_width": 8, "image_size_px": 64,
            "model_overrides": {"view_feature_dim": 16, "img_feature_dim": 64, "fusion_dims": [64, 32, 32]},

@@ -377,3 +377,36 @@ def test_init_from_a_model_with_fewer_views_grows_them(tmp_path):
     assert torch.allclose(w[:, 12:], 2.0 * prior[:, 12:], rtol=1e-4)
     # elevation-60 views vote for the elevation bins near 60 deg (bin centres -82.5 ... 82.5)
     assert int(w[:, 12].argmax()) in (9, 10)
+
+
+def test_extra_caches_add_other_queries_of_the_same_meshes(tiny_cache, tmp_path):
+    import dataclasses
+
+    from pfs_cli.model import ModelConfig
+    from pfs_cli.train import make_datasets
+
+    d, man = tiny_cache
+    second = tmp_path / "seed1"
+    rep = build_cache([man], second, dataclasses.replace(TINY_CACHE, seed=1, photo_light_prob=0.5), workers=0,
+                      progress=False, splits=("train",))
+    assert rep.done == 4
+    mc = ModelConfig(encoder="mv", view_size_px=32, image_size_px=64, resnet_width=8, **TINY_MODEL)
+    one, val1, _ = make_datasets(_cfg(tiny_cache, tmp_path / "r1"), mc)
+    both, val2, _ = make_datasets(_cfg(tiny_cache, tmp_path / "r2", extra_cache_dirs=[str(second)]), mc)
+    assert len(one.items) == 4 and len(both.items) == 8  # the 4 train meshes, twice
+    assert {Path(it.path).parent.parent for it in both.items} == {d / "cache", second}
+    with np.load(both.items[0].path) as a, np.load(both.items[4].path) as b:  # same mesh, other queries
+        assert not np.array_equal(a["q_viewpoints"], b["q_viewpoints"])
+    assert len(val1.items) == len(val2.items) == 1  # validation stays on cache_dir
+    s = train(_cfg(tiny_cache, tmp_path / "run", extra_cache_dirs=[str(second)], steps=3, bf16=False, export=True))
+    assert s["step"] == 3 and np.isfinite(s["losses"]).all()
+    from pfs_cli.weights import load_weights
+
+    prov = load_weights(s["weights"].replace(".json", ".pt")).manifest["provenance"]
+    assert prov["data"]["extra_cache_dirs"] == [str(second)]
+
+    other = tmp_path / "grid"
+    build_cache([man], other, dataclasses.replace(TINY_CACHE, view_size_px=24), workers=0, progress=False,
+                splits=("train",), limit=1)
+    with pytest.raises(TrainError, match="view_size_px"):
+        make_datasets(_cfg(tiny_cache, tmp_path / "r3", extra_cache_dirs=[str(other)]), mc)

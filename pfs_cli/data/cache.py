@@ -51,6 +51,10 @@ class CacheError(PfsError):
     """A cache folder that cannot be used (other config, unreadable); the message says the fix."""
 
 
+# CacheConfig fields added after caches were built, and the value that means "as before".
+_OMITTED_WHEN_OFF = {"photo_light_prob": 0.0}
+
+
 @dataclass(frozen=True)
 class CacheConfig:
     """What is rendered per mesh. Changing a field needs a new cache folder."""
@@ -88,6 +92,10 @@ class CacheConfig:
     texture_split: str = "train"
     # Seed of the per-mesh random streams (mixed with the mesh id).
     seed: int = 0
+    # Share of the colour queries lit like a photo (:func:`_photo_lights`): one strong key light, little
+    # ambient light, a glossier material (highlights). 0 = every query has the random lights of
+    # :func:`_randomise_lights` (caches built before this field; left out of the digest at 0).
+    photo_light_prob: float = 0.0
 
     @classmethod
     def wide(cls, **overrides) -> "CacheConfig":
@@ -107,6 +115,8 @@ class CacheConfig:
         steps = 60.0 / self.view_az_step_deg
         if self.view_az_step_deg <= 0 or abs(steps - round(steps)) > 1e-9:
             raise ValueError(f"view_az_step_deg must divide 60, got {self.view_az_step_deg}")
+        if not 0.0 <= self.photo_light_prob <= 1.0:
+            raise ValueError(f"photo_light_prob must be in [0, 1], got {self.photo_light_prob}")
         if self.n_queries < 1 or self.view_size_px < 8 or self.query_render_px < 16:
             raise ValueError("n_queries >= 1, view_size_px >= 8 and query_render_px >= 16 are needed")
 
@@ -119,7 +129,11 @@ class CacheConfig:
         return np.arange(self.n_azimuths) * self.view_az_step_deg
 
     def to_dict(self) -> dict:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        d = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        for k, off in _OMITTED_WHEN_OFF.items():  # fields added later: at their "off" value, older caches
+            if d[k] == off:                        # keep their config and digest
+                del d[k]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "CacheConfig":
@@ -213,13 +227,41 @@ def _randomise_lights(renderer, mesh, rng) -> None:
     if rng.random() < 0.7:
         d = rng.normal(size=3)
         d[2] = abs(d[2]) + 0.3  # from above, mostly
-        d /= np.linalg.norm(d)
-        z = d  # OpenGL lights shine along -z of their node
-        x = np.cross([0.0, 0.0, 1.0], z)
-        x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0.0, 0.0])
-        pose = np.eye(4)
-        pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-        scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=float(rng.uniform(0.5, 2.5))), pose=pose)
+        scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=float(rng.uniform(0.5, 2.5))),
+                  pose=_light_pose(d))
+
+
+def _light_pose(direction: np.ndarray) -> np.ndarray:
+    """Pose of a pyrender directional light shining along ``-direction`` (OpenGL lights shine along -z)."""
+    z = direction / np.linalg.norm(direction)
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0.0, 0.0])
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    return pose
+
+
+def _photo_lights(renderer, mesh, rng) -> None:
+    """Photo-like light for the colour scene of ``mesh``: one strong key light from above (object frame),
+    a weak fill along the camera, little ambient light, and a glossier material, so that the query has
+    hard shading and specular highlights (a lab photo under one lamp) rather than the even light of
+    the views."""
+    import pyrender
+
+    scene, mesh_node, _, lights = renderer._scene(mesh, "color")
+    lights[0].light.intensity = float(rng.uniform(0.2, 0.9))  # fill, along the camera
+    lights[1].light.intensity = 0.0
+    scene.ambient_light = np.full(3, rng.uniform(0.05, 0.25))
+    d = rng.normal(size=3)
+    d[2] = abs(d[2]) + 0.5  # from above: object frame z is up
+    warm = rng.uniform(-0.1, 0.1)
+    colour = np.clip(np.array([1.0 + warm, 1.0, 1.0 - warm]), 0, 1)
+    scene.add(pyrender.DirectionalLight(color=colour, intensity=float(rng.uniform(2.5, 5.0))), pose=_light_pose(d))
+    roughness, metallic = float(rng.uniform(0.2, 0.6)), float(rng.uniform(0.0, 0.4))
+    for prim in mesh_node.mesh.primitives:
+        if prim.material is not None:
+            prim.material.roughnessFactor = roughness
+            prim.material.metallicFactor = metallic
 
 
 # --- one mesh -----------------------------------------------------------------------------------------
@@ -280,7 +322,12 @@ def render_mesh_samples(entry: dict, cfg: CacheConfig, renderer=None) -> dict[st
         intr = query_intrinsics(size, d, rng.uniform(*cfg.object_fill))
         R, t = viewpoint_to_rotation(vp), np.array([0.0, 0.0, d])
         variant, kind = appearance_variant(mesh, rng, cfg.texture_split)
-        _randomise_lights(renderer, variant, rng)
+        # no draw when photo_light_prob is 0: caches built before it get the same queries
+        if cfg.photo_light_prob > 0 and rng.random() < cfg.photo_light_prob:
+            _photo_lights(renderer, variant, rng)
+            kind += "+photo"
+        else:
+            _randomise_lights(renderer, variant, rng)
         col = renderer.render(variant, R, t, intr, style="color")
         grey = renderer.render(mesh, R, t, intr, style="grey")
         out[f"q{j}_color"] = col.color
