@@ -20,7 +20,8 @@ RES = ROOT / "benchmarks" / "results" / "accuracy"
 PAPER_LINEMOD_ADD = {"1": 7.5, "6": 15.4, "8": 18.6, "10": 100.0}  # ADD-0.1d without refinement (paper)
 NAMES = {"1": "ape", "6": "cat", "8": "driller", "10": "eggbox"}
 # The training stages of the shipped model, in turn (docs/TRAINING.md; each starts from the one before).
-STAGE_CONFIGS = ("match_pretrain.json", "mv_default.json", "mv_effnet.json", "mv_wide.json", "mv_lowres.json")
+STAGE_CONFIGS = ("match_pretrain.json", "mv_default.json", "mv_effnet.json", "mv_wide.json", "mv_lowres.json",
+                 "mv_lowres_more.json")
 
 
 def f(v, nd=1):
