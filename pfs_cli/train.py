@@ -747,8 +747,9 @@ def export_run_weights(model, cfg: TrainConfig, summary: dict) -> Path:
     from pfs_cli.weights import save_weights
 
     name = cfg.export_name or f"pfs-{cfg.encoder}-{Path(cfg.run_dir).name}"
-    prov = {"kind": "trained", "trainer": "pfs_cli.train", "data": {"cache_dir": cfg.cache_dir,
-            "extra_cache_dirs": cfg.extra_cache_dirs, "manifests": cfg.manifests, "train_splits": cfg.train_splits}, "command": " ".join(sys.argv),
+    data = {"cache_dir": cfg.cache_dir, "extra_cache_dirs": cfg.extra_cache_dirs, "manifests": cfg.manifests,
+            "train_splits": cfg.train_splits}
+    prov = {"kind": "trained", "trainer": "pfs_cli.train", "data": data, "command": " ".join(sys.argv),
             "seed": cfg.seed, "steps": summary["step"], "batch_size": cfg.batch_size, "bf16": cfg.bf16,
             "world_size": summary["world_size"], "train_config": cfg.to_dict(),
             "date": time.strftime("%Y-%m-%d")}
