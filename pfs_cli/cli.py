@@ -677,6 +677,23 @@ def _parse_elevations(text: str) -> tuple[float, ...]:
     return vals
 
 
+def _parse_distance(text: str | None) -> tuple[float, float] | None:
+    """``--distance MIN,MAX``: the query cameras' distance range, in bounding-sphere radii."""
+    from .errors import PfsError
+
+    if text is None:
+        return None
+    vals = tuple(_floats(text, "--distance"))
+    if len(vals) != 2 or not 1.0 < vals[0] <= vals[1] <= 1000.0:
+        raise PfsError(f"--distance {text!r}: give MIN,MAX in bounding-sphere radii, 1 < MIN <= MAX <= 1000")
+    return vals
+
+
+DistanceOpt = Annotated[Optional[str], typer.Option(
+    "--distance", help="Query camera distances MIN,MAX in bounding-sphere radii (default 2.2,5; far, e.g. 8,20: "
+    "the weak perspective of most photos).")]
+
+
 @data_app.command("build-cache")
 @boundary
 def data_build_cache_cmd(
@@ -696,6 +713,7 @@ def data_build_cache_cmd(
                                       "meshes, e.g. a second cache to train on beside the first).")] = 0,
     photo_light: Annotated[float, typer.Option("--photo-light", help="Share of the queries lit like a photo "
                                                "(one strong key light, highlights), 0-1.")] = 0.0,
+    distance: DistanceOpt = None,
     limit: Annotated[Optional[int], typer.Option(help="At most this many meshes.")] = None,
     retry_failed: Annotated[bool, typer.Option("--retry-failed", help="Try the meshes that failed before again.")] = False,
 ):
@@ -707,6 +725,8 @@ def data_build_cache_cmd(
           "photo_light_prob": photo_light}
     if view_elevations is not None:
         kw["view_elevations_deg"] = _parse_elevations(view_elevations)
+    if distance is not None:
+        kw["distance"] = _parse_distance(distance)
     try:
         cfg = CacheConfig.wide(**kw) if wide else CacheConfig(**kw)
     except ValueError as e:
@@ -752,6 +772,7 @@ def data_build_testset_cmd(
     image_size: Annotated[int, typer.Option("--image-size", help="Query crop side, px (the model's image size).")] = 128,
     view_elevations: Annotated[str, typer.Option("--view-elevations", help="Elevations of the view grid, deg "
                                                  "(--view-elevations=-30,0,30,60 for the shipped model).")] = "0,30",
+    distance: DistanceOpt = None,
 ):
     """Render the fixed-seed synthetic test set (backgrounds and textures not used in training)."""
     from .synthetic_eval import build_synthetic_testset
@@ -759,7 +780,8 @@ def data_build_testset_cmd(
     info = build_synthetic_testset([str(m) for m in manifests], out, queries_per_mesh=queries_per_mesh, seed=seed,
                                    max_meshes=max_meshes, workers=workers, splits=tuple(splits.split(",")),
                                    view_size_px=view_size, image_size_px=image_size,
-                                   view_elevations_deg=_parse_elevations(view_elevations))
+                                   view_elevations_deg=_parse_elevations(view_elevations),
+                                   distance_radii=_parse_distance(distance))
     _console().print(f"test set: {info.get('n_samples')} samples of {info.get('n_meshes')} meshes in {out}")
 
 

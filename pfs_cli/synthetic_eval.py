@@ -38,8 +38,13 @@ def build_synthetic_testset(manifests, out_dir: str | os.PathLike, queries_per_m
                             samples_per_query: int = 1,
                             image_size_px: int = 128, view_size_px: int = 64, seed: int = 1234,
                             max_meshes: int | None = None, workers: int = 2, splits=("novel",),
-                            progress: bool | None = None, view_elevations_deg=(0.0, 30.0)) -> dict:
-    """Render and compose the fixed synthetic test set from the ``splits`` meshes of ``manifests``."""
+                            progress: bool | None = None, view_elevations_deg=(0.0, 30.0),
+                            distance_radii: tuple[float, float] | None = None) -> dict:
+    """Render and compose the fixed synthetic test set from the ``splits`` meshes of ``manifests``.
+
+    ``distance_radii``: the range of query camera distances in bounding-sphere radii (default: the
+    training cache's, ``CacheConfig.distance``); a far range (say 8-20) shows the objects with the weak
+    perspective of most real photos."""
     from pfs_cli.model import ModelConfig
 
     from .data.cache import CacheConfig, build_cache
@@ -54,8 +59,9 @@ def build_synthetic_testset(manifests, out_dir: str | os.PathLike, queries_per_m
         rng = np.random.default_rng(seed)  # a fixed, category-mixed subset
         entries = [entries[i] for i in sorted(rng.permutation(len(entries))[:max_meshes])]
     man = write_manifest(Manifest("synthetic-test", entries, seed=seed), out / "testset_manifest.json")
+    extra = {"distance": tuple(distance_radii)} if distance_radii is not None else {}
     cc = CacheConfig(view_size_px=view_size_px, n_queries=queries_per_mesh, texture_split="test", seed=seed,
-                     view_elevations_deg=tuple(view_elevations_deg))
+                     view_elevations_deg=tuple(view_elevations_deg), **extra)
     rep = build_cache([man], out / "cache", cc, workers=workers, splits=splits, progress=progress)
     items = cache_items(out / "cache", [man], splits)
     if not items:
@@ -83,6 +89,7 @@ def build_synthetic_testset(manifests, out_dir: str | os.PathLike, queries_per_m
     os.replace(tmp, out / "testset.npz")
     info = {"version": TESTSET_VERSION, "seed": seed, "n_samples": len(images), "n_meshes": len(items),
             "image_size_px": image_size_px, "view_size_px": view_size_px, "queries_per_mesh": queries_per_mesh,
+            "distance_radii": list(cc.distance),
             "categories": {c: int((cats[np.array(item_idx)] == c).sum()) for c in sorted(set(cats))},
             "failed": rep.failed, "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
     (out / "testset.json").write_text(json.dumps(info, indent=1))

@@ -327,3 +327,22 @@ def test_photo_lighting_changes_only_the_light_and_keeps_older_caches_digest(tmp
     assert m.sum() > 50
     a, b = plain["q0_color"][m].astype(float), photo["q0_color"][m].astype(float)
     assert np.abs(a - b).mean() > 5.0  # lit differently
+
+
+def test_query_distance_changes_the_perspective_not_the_viewpoint_or_size(tmp_path):
+    with pytest.raises(ValueError, match="distance"):
+        CacheConfig(distance=(0.9, 3.0))
+    with pytest.raises(ValueError, match="distance"):
+        CacheConfig(distance=(5.0, 3.0))
+    from pfs_cli.data.cache import render_mesh_samples
+
+    from pfs_cli.data.corpora import load_manifests
+
+    entry = dataclasses.asdict(load_manifests([_procedural_manifest(tmp_path, 1)])[0])
+    near = render_mesh_samples(entry, dataclasses.replace(CFG, distance=(2.2, 2.2)))
+    far = render_mesh_samples(entry, dataclasses.replace(CFG, distance=(20.0, 20.0)))
+    # the same random stream: the same viewpoint, and the crop framing keeps the object's size
+    np.testing.assert_array_equal(near["q_viewpoints"][0], far["q_viewpoints"][0])
+    a, b = near["q0_mask"], far["q0_mask"]
+    assert a.sum() > 50 and 0.6 < b.sum() / a.sum() < 1.6
+    assert (a != b).sum() > 0.02 * a.sum()  # but the outline changes with the perspective

@@ -50,6 +50,15 @@ def test_corpora_cache_train_and_synthetic_eval(tmp_path):
                                 "--random-shape").stdout)
     assert true_shape["overall"]["n"] == 4 and rand_shape["random_shape"] is True
     assert 0 <= true_shape["overall"]["acc_pi6"] <= 100
+    assert json.loads((tmp_path / "test" / "testset.json").read_text())["distance_radii"] == [2.2, 5.0]
+    # the same test set seen from far away (weak perspective), and a distance range that cannot be
+    pfs("data", "build-testset", man, "--out", tmp_path / "far", "--queries-per-mesh", 2, "--workers", 0,
+        "--view-size", 32, "--image-size", 64, "--distance", "8,20")
+    far = json.loads((tmp_path / "far" / "testset.json").read_text())
+    assert far["distance_radii"] == [8.0, 20.0] and far["n_samples"] == 4
+    bad_far = pfs("data", "build-testset", man, "--out", tmp_path / "far2", "--distance", "0.5,3", ok=False)
+    assert bad_far.returncode == 1 and "--distance" in bad_far.stderr and "Traceback" not in bad_far.stderr
+    assert len(bad_far.stderr.strip().splitlines()) == 1
     # a bad config is one clear line
     (tmp_path / "bad.json").write_text(json.dumps({**cfg, "no_such_field": 1}))
     bad = pfs("train", "--config", tmp_path / "bad.json", ok=False)

@@ -115,6 +115,8 @@ class CacheConfig:
         steps = 60.0 / self.view_az_step_deg
         if self.view_az_step_deg <= 0 or abs(steps - round(steps)) > 1e-9:
             raise ValueError(f"view_az_step_deg must divide 60, got {self.view_az_step_deg}")
+        if len(self.distance) != 2 or not 1.0 < self.distance[0] <= self.distance[1]:
+            raise ValueError(f"distance must be (min, max) radii with 1 < min <= max, got {self.distance}")
         if not 0.0 <= self.photo_light_prob <= 1.0:
             raise ValueError(f"photo_light_prob must be in [0, 1], got {self.photo_light_prob}")
         if self.n_queries < 1 or self.view_size_px < 8 or self.query_render_px < 16:
