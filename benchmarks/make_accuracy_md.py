@@ -53,8 +53,11 @@ def main(out_dir: str) -> None:
                  "synthetic-baseline.json", "lmo-dev.json", "lmo-dev-main-only.json", "lmo-time.txt",
                  "lmo-time-main-only.txt", "synthetic-mv-no-tta.json", "lmo-dev-no-tta.json", "lmo-time-no-tta.txt"):
         shutil.copy(src / name, RES / name)
-    if (src / "synthetic-pc.json").exists():  # optional: the point-cloud model (PC=weights of run_accuracy.sh)
-        shutil.copy(src / "synthetic-pc.json", RES / "synthetic-pc.json")
+    for name in ("synthetic-pc.json", "synthetic-mv-far.json"):  # optional: PC= and FAR= of run_accuracy.sh
+        if (src / name).exists():
+            shutil.copy(src / name, RES / name)
+        elif (RES / name).exists():
+            (RES / name).unlink()  # a stale result of other weights
     for name in ("accuracy_curve.png", "per_object.png", "error_histogram.png", "report.md"):
         if (src / "lmo-dev" / name).exists():
             shutil.copy(src / "lmo-dev" / name, RES / f"lmo-dev-{name}")
@@ -62,7 +65,7 @@ def main(out_dir: str) -> None:
         shutil.copy(src / f"horse_{i:02d}.json", RES / f"horse_{i:02d}.json")
 
     syn = {k: json.loads((RES / f"synthetic-{k}.json").read_text())
-           for k in ("mv", "mv-no-tta", "mv-random-shape", "mv-bf16", "baseline", "pc")
+           for k in ("mv", "mv-no-tta", "mv-random-shape", "mv-bf16", "baseline", "pc", "mv-far")
            if (RES / f"synthetic-{k}.json").exists()}
     lmo = json.loads((RES / "lmo-dev.json").read_text())
     lmo_main = json.loads((RES / "lmo-dev-main-only.json").read_text())
@@ -103,6 +106,18 @@ def main(out_dir: str) -> None:
                  f"{f(o['acc_pi6'])} / {f(o['median_err_deg'])} |")
         if k != "mv-bf16":
             readme_rows.append(f"| {label} | {f(o['acc_pi6'])} | {f(o['median_err_deg'])} |")
+    far_line = ""
+    if "mv-far" in syn:
+        fr, ft = syn["mv-far"], syn["mv-far"]["testset"]
+        far_line = (f"The same {ft['n_samples']} viewpoints of the same meshes seen from far away ("
+                    f"`pfs data build-testset --distance {','.join(f'{v:g}' for v in ft.get('distance_radii', []))}`, "
+                    f"in bounding-sphere radii; the set above: "
+                    f"{','.join(f'{v:g}' for v in syn['mv']['testset'].get('distance_radii', [2.2, 5.0]))}), the weak "
+                    f"perspective of most photos: Ours (MV) {f(fr['overall']['acc_pi6'])}% / "
+                    f"{f(fr['overall']['median_err_deg'])} deg.")
+        L += ["", far_line]
+        readme_rows.append(f"| Ours (MV), the same seen from far (weak perspective) | {f(fr['overall']['acc_pi6'])} | "
+                           f"{f(fr['overall']['median_err_deg'])} |")
     L += ["",
           "Targets of issue 6 for the default model: Ours (MV) >= 80% / <= 12 deg on novel objects, "
           "+10 points over the Baseline and over the random shape.", ""]

@@ -2,6 +2,7 @@
 # The accuracy benchmarks of benchmarks/accuracy.md, exactly as recorded.
 #   bash benchmarks/run_accuracy.sh WEIGHTS.pt BASELINE.pt TESTSET_DIR LMO_DIR OUT_DIR
 #   PC=pc-weights.pt bash benchmarks/run_accuracy.sh ...   # also the point-cloud model's row
+#   FAR=far-testset bash benchmarks/run_accuracy.sh ...     # also the novel set seen from far (build-testset --distance)
 set -euo pipefail
 W=${1:?weights}; B=${2:?baseline weights}; T=${3:?synthetic test set}; L=${4:?lmo-dev}; O=${5:?out dir}
 PFS=${PFS:-.venv/bin/pfs}
@@ -12,6 +13,9 @@ $PFS eval synthetic "$T" --weights "$W" --no-tta --json > "$O/synthetic-mv-no-tt
 $PFS eval synthetic "$T" --weights "$W" --random-shape --out "$O/synthetic-mv-random-shape" --json > "$O/synthetic-mv-random-shape.json"
 $PFS eval synthetic "$T" --weights "$W" --bf16 --json > "$O/synthetic-mv-bf16.json"
 $PFS eval synthetic "$T" --weights "$B" --out "$O/synthetic-baseline" --json > "$O/synthetic-baseline.json"
+if [ -n "${FAR:-}" ]; then
+  $PFS eval synthetic "$FAR" --weights "$W" --json > "$O/synthetic-mv-far.json"
+fi
 if [ -n "${PC:-}" ]; then
   $PFS eval synthetic "$T" --weights "$PC" --out "$O/synthetic-pc" --json > "$O/synthetic-pc.json"
 fi
