@@ -96,6 +96,12 @@ def build_synthetic_testset(manifests, out_dir: str | os.PathLike, queries_per_m
     return info
 
 
+def _default_distance() -> tuple[float, float]:
+    from .data.cache import CacheConfig
+
+    return CacheConfig().distance
+
+
 def _load_testset(testset_dir: Path):
     p = testset_dir / "testset.npz"
     if not p.exists():
@@ -219,7 +225,9 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         "tta": bool(tta),
         "tta_transforms": [list(t) for t in transforms],
         "model_config": mc.to_dict(),
-        "testset": {"dir": str(tdir), **{k: info[k] for k in ("seed", "n_samples", "n_meshes", "created")}},
+        "testset": {"dir": str(tdir), **{k: info[k] for k in ("seed", "n_samples", "n_meshes", "created")},
+                    # sets built before the field existed used the default (a light import: no GL)
+                    "distance_radii": info.get("distance_radii", list(_default_distance()))},
         "overall": {"acc_pi6": acc_pi6(errs), "median_err_deg": median_error(errs), "n": int(len(errs))},
         "per_category": per,
         "mean_over_categories": {"acc_pi6": float(np.mean([v["acc_pi6"] for v in per.values()])),

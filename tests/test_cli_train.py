@@ -56,6 +56,8 @@ def test_corpora_cache_train_and_synthetic_eval(tmp_path):
         "--view-size", 32, "--image-size", 64, "--distance", "8,20")
     far = json.loads((tmp_path / "far" / "testset.json").read_text())
     assert far["distance_radii"] == [8.0, 20.0] and far["n_samples"] == 4
+    far_rep = json.loads(pfs("eval", "synthetic", tmp_path / "far", "--weights", weights, "--json", "--no-tta").stdout)
+    assert far_rep["testset"]["distance_radii"] == [8.0, 20.0] and far_rep["overall"]["n"] == 4
     bad_far = pfs("data", "build-testset", man, "--out", tmp_path / "far2", "--distance", "0.5,3", ok=False)
     assert bad_far.returncode == 1 and "--distance" in bad_far.stderr and "Traceback" not in bad_far.stderr
     assert len(bad_far.stderr.strip().splitlines()) == 1
