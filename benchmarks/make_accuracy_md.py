@@ -106,18 +106,16 @@ def main(out_dir: str) -> None:
                  f"{f(o['acc_pi6'])} / {f(o['median_err_deg'])} |")
         if k != "mv-bf16":
             readme_rows.append(f"| {label} | {f(o['acc_pi6'])} | {f(o['median_err_deg'])} |")
-    far_line = ""
     if "mv-far" in syn:
         fr, ft = syn["mv-far"], dict(syn["mv-far"]["testset"])
         if "distance_radii" not in ft and Path(ft.get("dir", ""), "testset.json").exists():  # older reports
             ft["distance_radii"] = json.loads(Path(ft["dir"], "testset.json").read_text())["distance_radii"]
-        far_line = (f"The same {ft['n_samples']} viewpoints of the same meshes seen from far away ("
-                    f"`pfs data build-testset --distance {','.join(f'{v:g}' for v in ft.get('distance_radii', []))}`, "
-                    f"in bounding-sphere radii; `FAR=DIR` of run_accuracy.sh; the set above: "
-                    f"{','.join(f'{v:g}' for v in syn['mv']['testset'].get('distance_radii', [2.2, 5.0]))}), the weak "
-                    f"perspective of most photos: Ours (MV) {f(fr['overall']['acc_pi6'])}% / "
-                    f"{f(fr['overall']['median_err_deg'])} deg.")
-        L += ["", far_line]
+        L += ["", f"The same {ft['n_samples']} viewpoints of the same meshes seen from far away ("
+              f"`pfs data build-testset --distance {','.join(f'{v:g}' for v in ft.get('distance_radii', []))}`, "
+              f"in bounding-sphere radii; `FAR=DIR` of run_accuracy.sh; the set above: "
+              f"{','.join(f'{v:g}' for v in syn['mv']['testset'].get('distance_radii', [2.2, 5.0]))}), the weak "
+              f"perspective of most photos: Ours (MV) {f(fr['overall']['acc_pi6'])}% / "
+              f"{f(fr['overall']['median_err_deg'])} deg."]
         readme_rows.append(f"| Ours (MV), the same seen from far (weak perspective) | {f(fr['overall']['acc_pi6'])} | "
                            f"{f(fr['overall']['median_err_deg'])} |")
     L += ["",

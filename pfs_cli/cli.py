@@ -683,10 +683,13 @@ def _parse_distance(text: str | None) -> tuple[float, float] | None:
 
     if text is None:
         return None
+    from .data.cache import CacheConfig
+
     vals = tuple(_floats(text, "--distance"))
-    if len(vals) != 2 or not 1.0 < vals[0] <= vals[1] <= 1000.0:
-        raise PfsError(f"--distance {text!r}: give MIN,MAX in bounding-sphere radii, 1 < MIN <= MAX <= 1000")
-    return vals
+    try:
+        return CacheConfig(distance=vals).distance  # the one rule for the range: CacheConfig's own check
+    except ValueError as e:
+        raise PfsError(f"--distance {text!r}: {e}; give MIN,MAX in bounding-sphere radii") from None
 
 
 DistanceOpt = Annotated[Optional[str], typer.Option(
