@@ -738,6 +738,7 @@ def run_bop_eval(
         "weights": getattr(predictor, "weights_id", None),
         "tta": getattr(predictor, "tta", None),
         "tta_passes": getattr(predictor, "tta_passes", None),
+        "refine": getattr(predictor, "refine", None),
         "crop_context": getattr(getattr(predictor, "config", None), "crop_context", None),
         "filter": {"objects": ds.eval_obj_ids, "min_visib": ds.min_visib},
         "box_source": ds.box_source,
@@ -756,6 +757,7 @@ def run_bop_eval(
             "weights": getattr(m.predictor, "weights_id", None),
             "tta": getattr(m.predictor, "tta", None),
             "tta_passes": getattr(m.predictor, "tta_passes", None),
+            "refine": getattr(m.predictor, "refine", None),
             **method_summaries[m.name],
         }
     if out_dir is None:

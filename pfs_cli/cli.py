@@ -278,6 +278,10 @@ TtaPassesOpt = Annotated[int, typer.Option("--tta-passes", help="Test-time passe
                                            "mirror), 4 (shifts 0/30 x mirror), 2 (shifts 0/30: a quarter of the "
                                            "shape-side work of 8) or 1 (= --no-tta).")]
 
+RefineOpt = Annotated[bool, typer.Option("--refine/--no-refine", help="Refine each viewpoint by rendering the mesh "
+                                         "around it and comparing with the crop (more accurate: benchmarks/accuracy.md; "
+                                         "about 170 grey renders, 1-3 s per image on 2 cores: benchmarks/speed.md).")]
+
 
 def _check_tta_passes(tta_passes: int) -> None:
     from .errors import PfsError
@@ -287,11 +291,11 @@ def _check_tta_passes(tta_passes: int) -> None:
         raise PfsError(f"--tta-passes {tta_passes}: must be one of {', '.join(map(str, TTA_PASS_COUNTS))}")
 
 
-def _predictor(weights, bf16, batch_size=32, tta=True, tta_passes=8):
+def _predictor(weights, bf16, batch_size=32, tta=True, tta_passes=8, refine=True):
     from .predict import Predictor
 
     _check_tta_passes(tta_passes)
-    p = Predictor(weights, bf16=bf16, batch_size=batch_size, tta=tta_passes if tta else False)
+    p = Predictor(weights, bf16=bf16, batch_size=batch_size, tta=tta_passes if tta else False, refine=refine)
     if not p.trained:
         print(f"warning: weights {p.weights_id['name']} are {p.weights_id['kind']}: the poses are not meaningful",
               file=sys.stderr)
@@ -398,6 +402,7 @@ def predict_cmd(
     bf16: Bf16Opt = False,
     tta: TtaOpt = True,
     tta_passes: TtaPassesOpt = 8,
+    refine: RefineOpt = True,
     as_json: JsonOpt = False,
 ):
     """Estimate the object's pose in a photo or a folder of photos."""
@@ -429,7 +434,7 @@ def predict_cmd(
             fixed = _four(bbox, "--bbox")
             box_for = lambda f: (fixed, "given")  # noqa: E731
     intr_for = _intrinsics_option(intrinsics)
-    predictor = _predictor(weights, bf16, batch_size, tta, tta_passes)
+    predictor = _predictor(weights, bf16, batch_size, tta, tta_passes, refine)
     t0 = time.perf_counter()
     if is_embedding_path(shape):
         emb = load_embedding(shape)
@@ -563,6 +568,7 @@ def eval_bop_cmd(
     bf16: Bf16Opt = False,
     tta: TtaOpt = True,
     tta_passes: TtaPassesOpt = 8,
+    refine: RefineOpt = True,
     as_json: JsonOpt = False,
 ):
     """Accuracy on a BOP-format dataset (real photos, ground-truth poses): Acc_pi/6, MedErr, ADD(-S)-0.1d."""
@@ -579,10 +585,10 @@ def eval_bop_cmd(
             raise PfsError(f"--objects {objects!r}: expected comma-separated integers") from None
     if not 0.0 <= min_visib <= 1.0:
         raise PfsError(f"--min-visib {min_visib}: must be in [0, 1]")
-    predictor = _predictor(weights, bf16, tta=tta, tta_passes=tta_passes)
+    predictor = _predictor(weights, bf16, tta=tta, tta_passes=tta_passes, refine=refine)
     extra = None
     if baseline_weights:
-        extra = {"baseline": _predictor(baseline_weights, bf16, tta=tta, tta_passes=tta_passes)}
+        extra = {"baseline": _predictor(baseline_weights, bf16, tta=tta, tta_passes=tta_passes, refine=refine)}
     console = _console()
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=console, transient=True, disable=not sys.stderr.isatty()) as bar:
@@ -798,6 +804,7 @@ def eval_synthetic_cmd(
     limit: Annotated[Optional[int], typer.Option(help="Only the first N samples.")] = None,
     tta: TtaOpt = True,
     tta_passes: TtaPassesOpt = 8,
+    refine: RefineOpt = True,
     bf16: Bf16Opt = False,
     as_json: JsonOpt = False,
 ):
@@ -808,7 +815,8 @@ def eval_synthetic_cmd(
 
     _check_tta_passes(tta_passes)
     rep = evaluate_synthetic(weights or DEFAULT_WEIGHTS_NAME, testset, out_dir=out, bf16=bf16, limit=limit,
-                             random_shape=random_shape, tta=list(tta_transforms(tta_passes)) if tta else False)
+                             random_shape=random_shape, tta=list(tta_transforms(tta_passes)) if tta else False,
+                             refine=refine)
     if as_json:
         print(json.dumps(rep))
     else:

@@ -41,6 +41,9 @@ class PoseEstimate:
     bbox: tuple  # (x, y, w, h) used for the crop
     R_norm2cam: np.ndarray = field(repr=False, default=None)  # for drawing: pose of the norm mesh
     t_norm2cam: np.ndarray | None = field(repr=False, default=None)  # norm units
+    # render-and-compare refinement (pfs_cli.refine), or None when it did not run: the network's own
+    # viewpoint, which start won, the match scores and the renders spent
+    refinement: dict | None = None
 
 
 def tta_grid_step_deg(view_azimuths_deg, shifts_deg) -> int:
@@ -57,7 +60,7 @@ class Predictor:
     """Weights loaded once; ``embed_mesh`` then ``predict`` as often as needed."""
 
     def __init__(self, weights: str | None = None, device: str = "cpu", bf16: bool = False, batch_size: int = 32,
-                 tta: bool | int = True):
+                 tta: bool | int = True, refine: bool = True):
         from .weights import load_weights
 
         t0 = time.perf_counter()
@@ -81,6 +84,13 @@ class Predictor:
         self.transforms = tta_transforms(passes)[: self.tta_passes]
         self.tta = self.tta_passes > 1
         self._renderer = None
+        # Render-and-compare refinement of each viewpoint (pfs_cli.refine): on by default for the models
+        # that have the spatial match encoder it scores with; it needs the mesh (kept in memory, or
+        # reloaded from an embedding's recorded path).
+        from .refine import can_refine
+
+        self.refine = bool(refine) and can_refine(self.config)
+        self._refiner = None
         self.load_seconds = time.perf_counter() - t0
 
     @property
@@ -90,6 +100,14 @@ class Predictor:
 
             self._renderer = Renderer()
         return self._renderer
+
+    @property
+    def refiner(self):
+        if self._refiner is None:
+            from .refine import Refiner
+
+            self._refiner = Refiner(self.model, self.renderer, device=self.device, autocast=self._autocast)
+        return self._refiner
 
     # -- shape ------------------------------------------------------------------------------
     def embed_mesh(self, mesh) -> ShapeEmbedding:
@@ -202,23 +220,33 @@ class Predictor:
             rows = [i for i, t in enumerate(held) if t in wanted] or [0]
             transforms = [held[i] for i in rows]
             feats = [f[i] for i in rows]
-        decoded_all = []
+        R_orig2canon, _, _ = embedding.mesh_frame
+        intrinsics = intrinsics if intrinsics is not None else [None] * len(images)
+        mesh = self.mesh_for(embedding) if self.refine else None
+        results = []
         for s in range(0, len(images), self.batch_size):
             x = self.crops(images[s : s + self.batch_size], bboxes_xywh[s : s + self.batch_size]).to(self.device)
             with torch.inference_mode(), self._autocast():
                 out = self.model.forward_tta(x, feats, transforms)
-            decoded_all.append(decode_viewpoints(out, self.config, top_k=top_k))
-        R_orig2canon, _, _ = embedding.mesh_frame
-        intrinsics = intrinsics if intrinsics is not None else [None] * len(images)
-        results = []
-        i = 0
-        for dec in decoded_all:
+            dec = decode_viewpoints(out, self.config, top_k=top_k)
             for j in range(len(dec)):
-                rec = dec.record(j)
-                vp = dec.viewpoint(j)
-                results.append(self._place(vp, rec, bboxes_xywh[i], intrinsics[i], embedding, R_orig2canon))
-                i += 1
+                i = s + j
+                rec, vp, refinement = dec.record(j), dec.viewpoint(j), None
+                if mesh is not None:
+                    vp, refinement = self._refine(mesh, x[j].float().cpu(), vp, bboxes_xywh[i], intrinsics[i])
+                est = self._place(vp, rec, bboxes_xywh[i], intrinsics[i], embedding, R_orig2canon)
+                est.refinement = refinement
+                results.append(est)
         return results
+
+    def _refine(self, mesh, crop, vp: Viewpoint, bbox, intr) -> tuple[Viewpoint, dict]:
+        from .refine import distance_from_box
+
+        t0 = time.perf_counter()
+        r = self.refiner.refine(mesh, crop, vp, distance_from_box(bbox, intr, self.refiner.cfg.distance_radii))
+        return r.viewpoint, {"network_viewpoint": vp.as_dict(), "start": ("network", "azimuth flip")[r.start_index],
+                             "score": round(r.score, 4), "network_score": round(r.start_score, 4),
+                             "renders": r.renders, "seconds": round(time.perf_counter() - t0, 3)}
 
     def _place(self, vp, rec, bbox, intr, emb, R_orig2canon) -> PoseEstimate:
         R_allo = viewpoint_to_rotation(vp)
@@ -258,6 +286,7 @@ def pose_record(est: PoseEstimate, *, image: str, image_size, mesh_source: dict,
         "viewpoint": est.viewpoint.as_dict(),
         "confidence": {k: float(v) for k, v in est.confidence.items()},
         "alternatives": est.alternatives,
+        "refinement": est.refinement,
         "frame": est.frame,
         "R_obj2cam": np.asarray(est.R_obj2cam).tolist(),
         "t_obj2cam": None if est.t_obj2cam is None else [float(v) for v in est.t_obj2cam],

@@ -112,7 +112,7 @@ def _load_testset(testset_dir: Path):
 
 def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
                        batch_size: int = 32, device: str = "cpu", bf16: bool = False, limit: int | None = None,
-                       random_shape: bool = False, tta: bool = False) -> dict:
+                       random_shape: bool = False, tta: bool = False, refine: bool = False) -> dict:
     """Run ``weights`` (a name, a path, or a PoseNet) on the test set; write report.json / report.md.
 
     ``random_shape``: give every sample the shape of ANOTHER test mesh (a fixed derangement of the
@@ -121,6 +121,9 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     :data:`pfs_cli.model.decode.TTA_TRANSFORMS` (8 forward passes per sample; encoder 'mv'
     only, ignored for the others, and the report's ``tta`` says which was done), or over an
     explicit list of ``(shift_deg, flip)`` transforms (``tta_transforms`` in the report).
+    ``refine``: render-and-compare refinement of each viewpoint (:mod:`pfs_cli.refine`) with the
+    sample's mesh (the other mesh with ``random_shape``), for models that have the match encoder;
+    the report's ``refine`` says whether it ran.
 
     Returns the report dict: ``overall`` {acc_pi6, median_err_deg, n}, ``per_category``
     {cat: {...}}, ``mean_over_categories`` {acc_pi6, median_err_deg}, weights id, test set info,
@@ -197,7 +200,27 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
             return None
         return torch.stack([shape_feature(shape_of[int(ts["item"][i])], shift_deg, flip) for i in idx])
 
-    errs, preds = [], []
+    refiner, meshes = None, {}
+    if refine:
+        from .refine import Refiner, can_refine
+
+        if can_refine(mc):
+            from .render import Renderer
+
+            refiner = Refiner(model, Renderer(), device=device, autocast=lambda: autocast_context(device, bf16))
+            entries = {e["id"]: e for e in json.loads((tdir / "testset_manifest.json").read_text())["entries"]}
+
+    def mesh_of(it: int):
+        from .mesh import load_mesh
+
+        if it not in meshes:
+            e = entries[str(ts["ids"][it])]
+            meshes.clear()  # samples come in mesh order: keep one
+            refiner.renderer.close()
+            meshes[it] = load_mesh(e["path"], up=e["up"])
+        return meshes[it]
+
+    errs, preds, network_preds = [], [], []
     t0 = time.perf_counter()
     with torch.no_grad():
         for s in range(0, n, batch_size):
@@ -209,7 +232,12 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
             with autocast_context(device, bf16):
                 out = model.forward_tta(imgs, [shape_input(idx, sh, fl) for sh, fl in transforms], transforms)
             dec = decode_viewpoints(out, mc, top_k=1)
-            for pred, gt in zip(dec.angles_deg, ts["angles_deg"][idx]):
+            for j, (pred, gt) in enumerate(zip(dec.angles_deg, ts["angles_deg"][idx])):
+                network_preds.append([float(x) for x in pred])
+                if refiner is not None:
+                    r = refiner.refine(mesh_of(shape_of[int(ts["item"][idx[j]])]), imgs[j].float().cpu(), Viewpoint(*pred))
+                    v = r.viewpoint
+                    pred = (v.azimuth_deg, v.elevation_deg, v.inplane_deg)
                 preds.append([float(x) for x in pred])
                 errs.append(geodesic_error_deg(viewpoint_to_rotation(Viewpoint(*pred)),
                                                viewpoint_to_rotation(Viewpoint(*(float(x) for x in gt)))))
@@ -224,6 +252,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         "random_shape": bool(random_shape),
         "tta": bool(tta),
         "tta_transforms": [list(t) for t in transforms],
+        "refine": refiner is not None,
         "model_config": mc.to_dict(),
         "testset": {"dir": str(tdir), **{k: info[k] for k in ("seed", "n_samples", "n_meshes", "created")},
                     # sets built before the field existed used the default (a light import: no GL)
@@ -236,6 +265,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         # One record per sample, in test-set order: what was predicted against the truth (degrees).
         "samples": [{"index": i, "mesh": str(ts["ids"][int(ts["item"][i])]), "category": str(cats[i]),
                      "true_deg": [float(x) for x in ts["angles_deg"][i]], "pred_deg": preds[i],
+                     "network_pred_deg": network_preds[i],
                      "err_deg": float(errs[i])} for i in range(n)],
     }
     if out_dir is not None:

@@ -1,0 +1,140 @@
+"""Render-and-compare refinement (pfs_cli.refine): its moves, and the shipped weights recovering the
+sample photos' ground-truth viewpoints from starts that are off, as `pfs predict` reports them."""
+
+import json
+
+import jsonschema
+import numpy as np
+import pytest
+from conftest import ROOT, SAMPLES
+from typer.testing import CliRunner
+
+from pfs_cli.camera import Intrinsics
+from pfs_cli.cli import app
+from pfs_cli.pose import (
+    Viewpoint,
+    geodesic_error_deg,
+    rotation_to_viewpoint,
+    viewpoint_to_rotation,
+)
+from pfs_cli.refine import RefineConfig, distance_from_box, flipped, move
+
+PHOTOS = SAMPLES / "photos"
+SCHEMA = json.loads((ROOT / "docs" / "pose.schema.json").read_text())
+
+
+def test_moves_turn_about_the_camera_axes():
+    R = viewpoint_to_rotation(Viewpoint(30.0, 20.0, 0.0))
+    vp = rotation_to_viewpoint(move(R, (0, 0, 1), 10.0))  # about the optical axis: in-plane only
+    assert vp.azimuth_deg == pytest.approx(30.0) and vp.elevation_deg == pytest.approx(20.0)
+    assert abs(vp.inplane_deg) == pytest.approx(10.0)
+    for steps, expected in [((1, 0, 0), 10.0), ((0, -1, 0), 10.0), ((0, 0, 2), 20.0)]:
+        assert geodesic_error_deg(R, move(R, steps, 10.0)) == pytest.approx(expected)
+    assert 10.0 < geodesic_error_deg(R, move(R, (1, 1, 0), 10.0)) < 20.0  # two turns about perpendicular axes
+    np.testing.assert_allclose(move(move(R, (1, 0, 0), 7.0), (-1, 0, 0), 7.0), R, atol=1e-12)
+    assert flipped(Viewpoint(300.0, 10.0, -5.0)) == Viewpoint(120.0, 10.0, -5.0)
+
+
+def test_distance_from_box_and_config_checks():
+    intr = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
+    assert distance_from_box((0, 0, 100, 50), intr, 3.5) == pytest.approx(10.0)  # 2 radii span 100 px
+    assert distance_from_box((0, 0, 100, 50), None, 3.5) == 3.5
+    for bad in ({"steps_deg": ()}, {"steps_deg": (5.0, 0.0)}, {"moves_per_step": 0}, {"distance_radii": 1.0}):
+        with pytest.raises(ValueError):
+            RefineConfig(**bad)
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    from pfs_cli.predict import Predictor
+
+    return Predictor(None, tta=False)
+
+
+def _photo(i):
+    from pfs_cli.images import load_image
+
+    gt = json.loads((PHOTOS / f"horse_{i:02d}.json").read_text())
+    return load_image(PHOTOS / f"horse_{i:02d}.jpg"), gt
+
+
+def _colour_query(mesh, renderer, vp: Viewpoint, size: int, context: float):
+    """A textured render of the mesh at ``vp`` on a grey background, framed like the network's crop."""
+    import torch
+    from PIL import Image
+
+    from pfs_cli.camera import mask_to_bbox, network_crop_box
+    from pfs_cli.images import resize_and_pad
+
+    intr = Intrinsics.from_fov(256, 256, 30.0)
+    res = renderer.render(mesh, viewpoint_to_rotation(vp), np.array([0.0, 0.0, 4.0]), intr, style="color")
+    img = np.where(res.mask[..., None], res.color, np.uint8(110))
+    crop = resize_and_pad(Image.fromarray(img), network_crop_box(mask_to_bbox(res.mask), context), size)
+    return torch.from_numpy(np.array(crop)).permute(2, 0, 1).float() / 255.0
+
+
+@pytest.mark.parametrize("truth", [Viewpoint(200.0, 20.0, 5.0), Viewpoint(70.0, -10.0, -10.0)])
+def test_refinement_recovers_a_textured_render_from_a_start_20_deg_off(shipped, horse_path, renderer, truth,
+                                                                       one_torch_thread):
+    from pfs_cli.mesh import load_mesh
+
+    mesh = load_mesh(horse_path)
+    query = _colour_query(mesh, renderer, truth, shipped.config.image_size_px, shipped.config.crop_context)
+    start = Viewpoint(truth.azimuth_deg + 20.0, truth.elevation_deg - 8.0, truth.inplane_deg + 6.0)
+    R_true = viewpoint_to_rotation(truth)
+    e_start = geodesic_error_deg(viewpoint_to_rotation(start), R_true)
+    r = shipped.refiner.refine(mesh, query, start, 4.0)
+    e = geodesic_error_deg(viewpoint_to_rotation(r.viewpoint), R_true)
+    # measured: 20.8 -> 4.5 and 23.6 -> 17.0 deg (the greedy search can stop in a local maximum)
+    assert e_start > 20.0 and e < 0.75 * e_start, (e_start, e)
+    assert r.score > r.start_score and r.start_index == 0 and r.renders > 26
+
+
+def test_refinement_recovers_the_photo_viewpoint_from_a_start_20_deg_off(shipped, horse_path, one_torch_thread):
+    from pfs_cli.mesh import load_mesh
+
+    img, gt = _photo(0)
+    truth = Viewpoint.from_dict(gt["viewpoint"])
+    start = Viewpoint(truth.azimuth_deg + 20.0, truth.elevation_deg - 8.0, truth.inplane_deg + 6.0)
+    R_true = viewpoint_to_rotation(truth)
+    crop = shipped.crops([img], [gt["bbox"]])[0].float()
+    r = shipped.refiner.refine(load_mesh(horse_path), crop, start,
+                               distance_from_box(gt["bbox"], Intrinsics(**gt["intrinsics"]), 3.5))
+    assert geodesic_error_deg(viewpoint_to_rotation(start), R_true) > 20.0
+    assert geodesic_error_deg(viewpoint_to_rotation(r.viewpoint), R_true) < 10.0
+
+
+def test_refinement_turns_a_back_to_front_start_around(shipped, horse_path, one_torch_thread):
+    from pfs_cli.mesh import load_mesh
+
+    img, gt = _photo(0)
+    truth = Viewpoint.from_dict(gt["viewpoint"])
+    crop = shipped.crops([img], [gt["bbox"]])[0].float()
+    r = shipped.refiner.refine(load_mesh(horse_path), crop, flipped(truth),
+                               distance_from_box(gt["bbox"], Intrinsics(**gt["intrinsics"]), 3.5))
+    assert r.start_index == 1  # the azimuth flip of the (wrong) start won
+    assert geodesic_error_deg(viewpoint_to_rotation(r.viewpoint), viewpoint_to_rotation(truth)) < 15.0
+
+
+def test_predict_reports_the_refinement_and_no_refine_turns_it_off(tmp_path, horse_path, monkeypatch, one_torch_thread):
+    monkeypatch.chdir(tmp_path)
+    _, gt = _photo(0)
+    K = gt["intrinsics"]
+    args = ["predict", str(PHOTOS / "horse_00.jpg"), str(horse_path), "--bbox", ",".join(map(str, gt["bbox"])),
+            "--intrinsics", f"{K['fx']},{K['fy']},{K['cx']},{K['cy']}", "--json", "--no-overlay", "--tta-passes", "2"]
+    runner = CliRunner()
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    rec = json.loads(res.stdout)
+    jsonschema.validate(rec, SCHEMA)
+    ref = rec["refinement"]
+    assert ref["renders"] > 26 and ref["score"] >= ref["network_score"]
+    # the reported pose is the refined one, within 30 deg of the ground truth (egocentric, file frame)
+    err = geodesic_error_deg(np.asarray(rec["R_obj2cam"]), np.asarray(gt["R_obj2cam"]))
+    assert err < 30.0, err
+    off = runner.invoke(app, [*args, "--no-refine"])
+    assert off.exit_code == 0, off.output
+    rec_off = json.loads(off.stdout)
+    jsonschema.validate(rec_off, SCHEMA)
+    assert rec_off["refinement"] is None
+    assert rec_off["viewpoint"] == pytest.approx(ref["network_viewpoint"], abs=1e-6)
