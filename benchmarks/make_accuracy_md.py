@@ -50,10 +50,13 @@ def main(out_dir: str) -> None:
     src = Path(out_dir)
     RES.mkdir(parents=True, exist_ok=True)
     for name in ("synthetic-mv.json", "synthetic-mv-random-shape.json", "synthetic-mv-bf16.json",
-                 "synthetic-baseline.json", "lmo-dev.json", "lmo-dev-main-only.json", "lmo-time.txt",
-                 "lmo-time-main-only.txt", "synthetic-mv-no-tta.json", "lmo-dev-no-tta.json", "lmo-time-no-tta.txt"):
+                 "synthetic-baseline.json", "lmo-dev.json", "lmo-time.txt", "synthetic-mv-no-tta.json",
+                 "synthetic-mv-no-refine.json", "lmo-dev-no-refine.json", "lmo-time-no-refine.txt"):
         shutil.copy(src / name, RES / name)
-    for name in ("synthetic-pc.json", "synthetic-mv-far.json"):  # optional: PC= and FAR= of run_accuracy.sh
+    for name in ("lmo-dev-main-only.json", "lmo-time-main-only.txt", "lmo-dev-no-tta.json", "lmo-time-no-tta.txt"):
+        (RES / name).unlink(missing_ok=True)  # written by the session-6 version of run_accuracy.sh
+    # optional: PC= and FAR= of run_accuracy.sh
+    for name in ("synthetic-pc.json", "synthetic-mv-far.json", "synthetic-mv-far-no-refine.json"):
         if (src / name).exists():
             shutil.copy(src / name, RES / name)
         elif (RES / name).exists():
@@ -65,14 +68,13 @@ def main(out_dir: str) -> None:
         shutil.copy(src / f"horse_{i:02d}.json", RES / f"horse_{i:02d}.json")
 
     syn = {k: json.loads((RES / f"synthetic-{k}.json").read_text())
-           for k in ("mv", "mv-no-tta", "mv-random-shape", "mv-bf16", "baseline", "pc", "mv-far")
+           for k in ("mv", "mv-no-refine", "mv-no-tta", "mv-random-shape", "mv-bf16", "baseline", "pc", "mv-far",
+                     "mv-far-no-refine")
            if (RES / f"synthetic-{k}.json").exists()}
     lmo = json.loads((RES / "lmo-dev.json").read_text())
-    lmo_main = json.loads((RES / "lmo-dev-main-only.json").read_text())
     t_all = (RES / "lmo-time.txt").read_text().strip()
-    t_main = (RES / "lmo-time-main-only.txt").read_text().strip()
-    lmo_no_tta = json.loads((RES / "lmo-dev-no-tta.json").read_text())
-    t_no_tta = (RES / "lmo-time-no-tta.txt").read_text().strip()
+    lmo_no_ref = json.loads((RES / "lmo-dev-no-refine.json").read_text())
+    t_no_ref = (RES / "lmo-time-no-refine.txt").read_text().strip()
     w = syn["mv"]["weights"]
     cats = list(syn["mv"]["per_category"])
 
@@ -83,8 +85,10 @@ def main(out_dir: str) -> None:
          " `benchmarks/train_configs/%s` (each starts from the one before);"
          % (w["name"], str(w["sha256"])[:16], "`, `".join(STAGE_CONFIGS)),
          "Baseline: `benchmarks/train_configs/baseline.json`. Budgets and what was tried: [trials.md](trials.md).",
-         "Test-time augmentation (`--tta`, the default of `pfs predict` and `pfs eval`: %s) is on unless a row "
-         "says otherwise; it does not apply to the Baseline and PC models." % describe_tta(syn["mv"]), "",
+         "Test-time augmentation (`--tta`, the default of `pfs predict` and `pfs eval`: %s) and render-and-compare "
+         "refinement (`--refine`, the default: docs/OUTPUT.md, `pfs_cli/refine.py`) are on unless a row says "
+         "otherwise; neither applies to the Baseline and PC models (no views, no match encoder)."
+         % describe_tta(syn["mv"]), "",
          "## Novel objects, synthetic (`pfs eval synthetic`)", "",
          f"{syn['mv']['testset']['n_samples']} samples of {syn['mv']['testset']['n_meshes']} held-out meshes "
          f"(seed {syn['mv']['testset']['seed']}; Sweet Home 3D Vehicles and Characters held out whole, held-out "
@@ -92,7 +96,8 @@ def main(out_dir: str) -> None:
          "| method | " + " | ".join(cats) + " | mean over categories | all samples |",
          "|---|" + "---|" * (len(cats) + 2)]
     rows = [("Baseline (no shape)", "baseline"), ("Ours (PC)", "pc"), ("Ours (MV)", "mv"),
-            ("Ours (MV), no test-time augmentation", "mv-no-tta"),
+            ("Ours (MV), no refinement", "mv-no-refine"),
+            ("Ours (MV), the network alone (no test-time augmentation, no refinement)", "mv-no-tta"),
             ("Ours (MV), random shape", "mv-random-shape"), ("Ours (MV), bf16 autocast", "mv-bf16")]
     readme_rows = ["| method | Acc_pi/6 (%) | MedErr (deg) |", "|---|---|---|"]
     for label, k in rows:
@@ -115,7 +120,9 @@ def main(out_dir: str) -> None:
               f"in bounding-sphere radii; `FAR=DIR` of run_accuracy.sh; the set above: "
               f"{','.join(f'{v:g}' for v in syn['mv']['testset'].get('distance_radii', [2.2, 5.0]))}), the weak "
               f"perspective of most photos: Ours (MV) {f(fr['overall']['acc_pi6'])}% / "
-              f"{f(fr['overall']['median_err_deg'])} deg."]
+              f"{f(fr['overall']['median_err_deg'])} deg"
+              + (f"; without refinement {f(syn['mv-far-no-refine']['overall']['acc_pi6'])}% / "
+                 f"{f(syn['mv-far-no-refine']['overall']['median_err_deg'])} deg." if "mv-far-no-refine" in syn else ".")]
         readme_rows.append(f"| Ours (MV), the same seen from far (weak perspective) | {f(fr['overall']['acc_pi6'])} | "
                            f"{f(fr['overall']['median_err_deg'])} |")
     L += ["",
@@ -154,13 +161,11 @@ def main(out_dir: str) -> None:
           "LINEMOD's real images (or ShapeNet renders), this model on synthetic renders of other objects "
           "only (none of these four objects, no real photos); the paper's ADD uses its own translation, "
           "this one is estimated from the box.", "",
-          f"Time of the whole lmo-dev run on this machine: {t_all} with both baselines and the report "
-          f"(the baselines run the predictor again), {t_main} for the model alone (target: under 2 minutes); "
-          f"that run alone gave the same Acc_pi/6 {f(lmo_main['acc_pi6'])}% and ADD(-S)-0.1d {f(lmo_main['add_01d'])}%. "
-          f"Without test-time augmentation (`--no-tta`): Acc_pi/6 {f(lmo_no_tta['acc_pi6'])}%, MedErr "
-          f"{f(lmo_no_tta['median_err_deg'])} deg, ADD(-S)-0.1d {f(lmo_no_tta['add_01d'])}%, in {t_no_tta}. "
-          "These times are single runs on a shared machine (the same commands took 31.7 s, 20.3 s and 11.8 s "
-          "with the 12-view session-3 model in one run and about 50% longer in another), so they are indicative only.", "",
+          f"Without refinement (`--no-refine`, test-time augmentation on): Acc_pi/6 {f(lmo_no_ref['acc_pi6'])}%, "
+          f"MedErr {f(lmo_no_ref['median_err_deg'])} deg, ADD(-S)-0.1d {f(lmo_no_ref['add_01d'])}%, in {t_no_ref} "
+          "for the model alone (the session-4 target of 2 minutes holds only without refinement). The run above "
+          f"took {t_all} with both baselines and the report (the random-shape baseline runs the predictor, "
+          "refinement included, again). Single runs on a shared machine: indicative only.", "",
           "## The shipped samples", "",
           "`pfs predict samples/photos/horse_NN.jpg samples/horse.obj --bbox <ground-truth box>` with the default "
           "weights, rotation error against the ground truth in the photo's JSON:", "",

@@ -7,14 +7,17 @@ set -euo pipefail
 W=${1:?weights}; B=${2:?baseline weights}; T=${3:?synthetic test set}; L=${4:?lmo-dev}; O=${5:?out dir}
 PFS=${PFS:-.venv/bin/pfs}
 mkdir -p "$O"
-# test-time augmentation (--tta, 8 passes over shape shifts and mirrors) is the default of every command
+# test-time augmentation (--tta, 8 passes over shape shifts and mirrors) and render-and-compare
+# refinement (--refine) are the defaults of every command
 $PFS eval synthetic "$T" --weights "$W" --out "$O/synthetic-mv" --json > "$O/synthetic-mv.json"
-$PFS eval synthetic "$T" --weights "$W" --no-tta --json > "$O/synthetic-mv-no-tta.json"
+$PFS eval synthetic "$T" --weights "$W" --no-refine --json > "$O/synthetic-mv-no-refine.json"
+$PFS eval synthetic "$T" --weights "$W" --no-tta --no-refine --json > "$O/synthetic-mv-no-tta.json"
 $PFS eval synthetic "$T" --weights "$W" --random-shape --out "$O/synthetic-mv-random-shape" --json > "$O/synthetic-mv-random-shape.json"
 $PFS eval synthetic "$T" --weights "$W" --bf16 --json > "$O/synthetic-mv-bf16.json"
 $PFS eval synthetic "$T" --weights "$B" --out "$O/synthetic-baseline" --json > "$O/synthetic-baseline.json"
 if [ -n "${FAR:-}" ]; then
   $PFS eval synthetic "$FAR" --weights "$W" --json > "$O/synthetic-mv-far.json"
+  $PFS eval synthetic "$FAR" --weights "$W" --no-refine --json > "$O/synthetic-mv-far-no-refine.json"
 fi
 if [ -n "${PC:-}" ]; then
   $PFS eval synthetic "$T" --weights "$PC" --out "$O/synthetic-pc" --json > "$O/synthetic-pc.json"
@@ -22,10 +25,8 @@ fi
 /usr/bin/time -f "%e s wall" -o "$O/lmo-time.txt" \
   $PFS eval bop "$L" --objects 1,6,8,10 --min-visib 0.8 --box gt_visib --weights "$W" \
     --baseline-weights "$B" --random-shape --out "$O/lmo-dev" --json > "$O/lmo-dev.json"
-/usr/bin/time -f "%e s wall" -o "$O/lmo-time-main-only.txt" \
-  $PFS eval bop "$L" --objects 1,6,8,10 --min-visib 0.8 --box gt_visib --weights "$W" --json > "$O/lmo-dev-main-only.json"
-/usr/bin/time -f "%e s wall" -o "$O/lmo-time-no-tta.txt" \
-  $PFS eval bop "$L" --objects 1,6,8,10 --min-visib 0.8 --box gt_visib --weights "$W" --no-tta --json > "$O/lmo-dev-no-tta.json"
+/usr/bin/time -f "%e s wall" -o "$O/lmo-time-no-refine.txt" \
+  $PFS eval bop "$L" --objects 1,6,8,10 --min-visib 0.8 --box gt_visib --weights "$W" --no-refine --json > "$O/lmo-dev-no-refine.json"
 for i in 00 01 02 03; do
   $PFS predict samples/photos/horse_$i.jpg samples/horse.obj --weights "$W" --no-overlay \
     --bbox "$(python3 -c "import json;print(','.join(map(str,json.load(open('samples/photos/horse_$i.json'))['bbox'])))")" \

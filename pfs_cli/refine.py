@@ -31,8 +31,8 @@ class RefineConfig:
 
     # Rotation step sizes, coarse to fine (deg). The first step tries all 26 neighbours on the 3 x 3 x 3
     # grid of rotations about the camera's x, y and z axes; the finer steps try the 6 single-axis moves.
-    steps_deg: tuple[float, ...] = (10.0, 5.0, 2.5)
-    moves_per_step: int = 3  # at most this many accepted moves at each step size
+    steps_deg: tuple[float, ...] = (10.0, 5.0, 2.5, 1.25)
+    moves_per_step: int = 5  # at most this many accepted moves at each step size
     flip_start: bool = True  # also start from the viewpoint turned 180 deg in azimuth
     render_px: int = 128  # side of the square render before cropping
     # Camera distance in bounding-sphere radii when it cannot be told from intrinsics and the box
