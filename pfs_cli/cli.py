@@ -449,6 +449,9 @@ def predict_cmd(
     if overlay_dir is not None and predictor.mesh_for(emb) is None:
         raise PfsError(f"{shape}: the embedding's mesh {emb.meta['mesh']['path']} is gone or changed; "
                        "pass the mesh itself to draw overlays")
+    if predictor.refine and predictor.mesh_for(emb) is None:
+        print(f"warning: {shape}: the embedding's mesh {emb.meta['mesh']['path']} is gone or changed, so the "
+              "viewpoints are not refined (pass the mesh itself, or --no-refine to silence this)", file=sys.stderr)
 
     records, failures = [], []
     console = _console()

@@ -138,3 +138,22 @@ def test_predict_reports_the_refinement_and_no_refine_turns_it_off(tmp_path, hor
     jsonschema.validate(rec_off, SCHEMA)
     assert rec_off["refinement"] is None
     assert rec_off["viewpoint"] == pytest.approx(ref["network_viewpoint"], abs=1e-6)
+
+
+def test_embedding_whose_mesh_is_gone_predicts_unrefined_with_a_warning(tmp_path, horse_path, monkeypatch,
+                                                                         one_torch_thread):
+    import shutil
+
+    monkeypatch.chdir(tmp_path)
+    mesh = tmp_path / "horse.obj"
+    shutil.copy(horse_path, mesh)
+    runner = CliRunner()
+    res = runner.invoke(app, ["embed-shape", str(mesh), "--out", str(tmp_path / "h.npz"), "--tta-passes", "2"])
+    assert res.exit_code == 0, res.output
+    mesh.unlink()
+    _, gt = _photo(1)
+    res = runner.invoke(app, ["predict", str(PHOTOS / "horse_01.jpg"), str(tmp_path / "h.npz"), "--tta-passes", "2",
+                              "--bbox", ",".join(map(str, gt["bbox"])), "--json", "--no-overlay"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.stdout)["refinement"] is None
+    assert "not refined" in res.stderr and "Traceback" not in res.stderr
