@@ -98,7 +98,7 @@ def main(out_dir: str) -> None:
     rows = [("Baseline (no shape)", "baseline"), ("Ours (PC)", "pc"), ("Ours (MV)", "mv"),
             ("Ours (MV), no refinement", "mv-no-refine"),
             ("Ours (MV), the network alone (no test-time augmentation, no refinement)", "mv-no-tta"),
-            ("Ours (MV), random shape", "mv-random-shape"), ("Ours (MV), bf16 autocast", "mv-bf16")]
+            ("Ours (MV), random shape, no refinement", "mv-random-shape"), ("Ours (MV), bf16 autocast, no refinement", "mv-bf16")]
     readme_rows = ["| method | Acc_pi/6 (%) | MedErr (deg) |", "|---|---|---|"]
     for label, k in rows:
         if k not in syn:
