@@ -23,6 +23,7 @@ from .embedding import EmbeddingError, ShapeEmbedding, embedding_meta
 from .errors import PfsError
 from .images import resize_and_pad
 from .pose import CONVENTION_ID, Viewpoint, viewpoint_to_rotation
+from .refine import Refiner, can_refine, distance_from_box
 
 RECORD_SCHEMA = "pfs-pose/1"
 
@@ -87,8 +88,6 @@ class Predictor:
         # Render-and-compare refinement of each viewpoint (pfs_cli.refine): on by default for the models
         # that have the spatial match encoder it scores with; it needs the mesh (kept in memory, or
         # reloaded from an embedding's recorded path).
-        from .refine import can_refine
-
         self.refine = bool(refine) and can_refine(self.config)
         self._refiner = None
         self.load_seconds = time.perf_counter() - t0
@@ -104,8 +103,6 @@ class Predictor:
     @property
     def refiner(self):
         if self._refiner is None:
-            from .refine import Refiner
-
             self._refiner = Refiner(self.model, self.renderer, device=self.device, autocast=self._autocast)
         return self._refiner
 
@@ -240,8 +237,6 @@ class Predictor:
         return results
 
     def _refine(self, mesh, crop, vp: Viewpoint, bbox, intr) -> tuple[Viewpoint, dict]:
-        from .refine import distance_from_box
-
         t0 = time.perf_counter()
         r = self.refiner.refine(mesh, crop, vp, distance_from_box(bbox, intr, self.refiner.cfg.distance_radii))
         return r.viewpoint, {"network_viewpoint": vp.as_dict(), "start": ("network", "azimuth flip")[r.start_index],

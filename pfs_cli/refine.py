@@ -116,17 +116,13 @@ class Refiner:
         from PIL import Image
 
         from .images import resize_and_pad
-        from .render import fit_fov_deg, shade_depth
 
         rs = self.cfg.render_px
-        intr = Intrinsics.from_fov(rs, rs, fit_fov_deg(distance, margin=1.02))
-        t = np.array([0.0, 0.0, float(distance)])
         out = []
         for R in rotations:
-            res = self.renderer.render(mesh, R, t, intr, depth_only=True)
-            grey = shade_depth(res.depth, intr)
+            res = self.renderer.render_grey(mesh, R, distance, rs)
             box = mask_to_bbox(res.mask) or (rs / 4, rs / 4, rs / 2, rs / 2)
-            out.append(np.asarray(resize_and_pad(Image.fromarray(grey), network_crop_box(box, self.crop_context),
+            out.append(np.asarray(resize_and_pad(Image.fromarray(res.color), network_crop_box(box, self.crop_context),
                                                  self.crop_px)))
         return torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2).float().div_(255.0)
 

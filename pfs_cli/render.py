@@ -229,6 +229,16 @@ class Renderer:
         R, t = viewpoint_pose(vp, distance)
         return self.render(mesh, R, t, intr, style=style)
 
+    def render_grey(self, mesh, R_obj2cam: np.ndarray, distance: float, size: int) -> RenderResult:
+        """The grey view style at any rotation: the ``norm`` mesh on the optical axis at ``distance``
+        radii (the bounding sphere fits the square image of side ``size``), one depth-only pass
+        shaded by :func:`shade_depth` (several times faster than a lit render on llvmpipe).
+        The views and the refinement's renders (:mod:`pfs_cli.refine`) both come from here."""
+        intr = Intrinsics.from_fov(size, size, fit_fov_deg(distance, margin=1.02))
+        res = self.render(mesh, R_obj2cam, np.array([0.0, 0.0, float(distance)]), intr, depth_only=True)
+        res.color = shade_depth(res.depth, intr)
+        return res
+
     def render_views(
         self,
         mesh,
@@ -260,11 +270,8 @@ class Renderer:
         render_size = max(size * supersample, 64)
         out = []
         for vp in viewpoints:
-            if style == "grey":  # shaded from the depth map: one depth-only pass, several times faster than lit
-                intr = Intrinsics.from_fov(render_size, render_size, fit_fov_deg(VIEW_DISTANCE, margin=1.02))
-                R, t = viewpoint_pose(vp, VIEW_DISTANCE)
-                res = self.render(mesh, R, t, intr, depth_only=True)
-                res.color = shade_depth(res.depth, intr)
+            if style == "grey":
+                res = self.render_grey(mesh, viewpoint_to_rotation(vp), VIEW_DISTANCE, render_size)
             else:
                 res = self.render_viewpoint(mesh, vp, render_size, style=style)
             img = Image.fromarray(res.color)
