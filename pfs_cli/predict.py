@@ -23,7 +23,7 @@ from .embedding import EmbeddingError, ShapeEmbedding, embedding_meta
 from .errors import PfsError
 from .images import resize_and_pad
 from .pose import CONVENTION_ID, Viewpoint, viewpoint_to_rotation
-from .refine import Refiner, can_refine, distance_from_box
+from .refine import ALTERNATIVES_CONSIDERED, Refiner, can_refine, distance_from_box
 
 RECORD_SCHEMA = "pfs-pose/1"
 
@@ -225,22 +225,28 @@ class Predictor:
             x = self.crops(images[s : s + self.batch_size], bboxes_xywh[s : s + self.batch_size]).to(self.device)
             with torch.inference_mode(), self._autocast():
                 out = self.model.forward_tta(x, feats, transforms)
-            dec = decode_viewpoints(out, self.config, top_k=top_k)
+            # refinement also starts from the network's alternatives (the joint top-k does not depend on k)
+            dec = decode_viewpoints(out, self.config, top_k=max(top_k, ALTERNATIVES_CONSIDERED) if mesh else top_k)
             for j in range(len(dec)):
                 i = s + j
                 rec, vp, refinement = dec.record(j), dec.viewpoint(j), None
+                rec["alternatives"] = rec["alternatives"][:top_k]
                 if mesh is not None:
-                    vp, refinement = self._refine(mesh, x[j].float().cpu(), vp, bboxes_xywh[i], intrinsics[i])
+                    vp, refinement = self._refine(mesh, x[j].float().cpu(), dec, j, bboxes_xywh[i], intrinsics[i])
                 est = self._place(vp, rec, bboxes_xywh[i], intrinsics[i], embedding, R_orig2canon)
                 est.refinement = refinement
                 results.append(est)
         return results
 
-    def _refine(self, mesh, crop, vp: Viewpoint, bbox, intr) -> tuple[Viewpoint, dict]:
+    def _refine(self, mesh, crop, dec, j: int, bbox, intr) -> tuple[Viewpoint, dict]:
+        """Refine sample ``j`` of the decoded batch ``dec`` (its viewpoint, alternatives and bin beliefs)."""
         t0 = time.perf_counter()
-        r = self.refiner.refine(mesh, crop, vp, distance_from_box(bbox, intr, self.refiner.cfg.distance_radii))
-        return r.viewpoint, {"network_viewpoint": vp.as_dict(), "start": ("network", "azimuth flip")[r.start_index],
+        vp = dec.viewpoint(j)
+        r = self.refiner.refine(mesh, crop, vp, distance_from_box(bbox, intr, self.refiner.cfg.distance_radii),
+                                alternatives=dec.alternatives(j), log_prior=lambda v: dec.log_prior(j, v))
+        return r.viewpoint, {"network_viewpoint": vp.as_dict(), "start": r.start,
                              "score": round(r.score, 4), "network_score": round(r.start_score, 4),
+                             "log_prior": round(r.log_prior, 4),
                              "renders": r.renders, "seconds": round(time.perf_counter() - t0, 3)}
 
     def _place(self, vp, rec, bbox, intr, emb, R_orig2canon) -> PoseEstimate:

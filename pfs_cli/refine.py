@@ -7,11 +7,13 @@ the object (``camera.network_crop_box`` of the render's box), and scores it by t
 match encoder's spatial features of the render and of the query crop: the features the network
 already uses to compare the query with its views (:class:`pfs_cli.model.encoders.SpatialMatchEncoder`,
 grey input, so textures and colours count little). A greedy search climbs from each start, moving by
-small rotations about the camera's axes (no gimbal trouble near the poles); the highest score over all
-starts wins. The starts are the network's viewpoint and the same viewpoint turned 180 deg in azimuth.
+small rotations about the camera's axes (no gimbal trouble near the poles). The starts are the network's
+viewpoint, the same viewpoint turned 180 deg in azimuth, and the network's best alternative that lies
+elsewhere. The winner is the result with the highest score plus a small weight times the network's log
+probability of it: render scores alone let the flip win too often where they nearly tie.
 
 Renders are grey, shaded from a depth-only pass like the views (several times faster than lit renders
-on llvmpipe). Measured in benchmarks/trials.md (session 8) and benchmarks/accuracy.md.
+on llvmpipe). Measured in benchmarks/trials.md (sessions 8 and 9) and benchmarks/accuracy.md.
 """
 
 from __future__ import annotations
@@ -22,7 +24,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from .camera import Intrinsics, mask_to_bbox, network_crop_box
-from .pose import Viewpoint, rotation_to_viewpoint, viewpoint_to_rotation
+from .pose import Viewpoint, geodesic_error_deg, rotation_to_viewpoint, viewpoint_to_rotation
+
+
+ALTERNATIVES_CONSIDERED = 8  # how many of the network's top viewpoints the callers decode for the starts
 
 
 @dataclass(frozen=True)
@@ -34,6 +39,14 @@ class RefineConfig:
     steps_deg: tuple[float, ...] = (10.0, 5.0, 2.5, 1.25)
     moves_per_step: int = 5  # at most this many accepted moves at each step size
     flip_start: bool = True  # also start from the viewpoint turned 180 deg in azimuth
+    # also start from this many of the network's next-best viewpoints (its top-k alternatives), each at
+    # least ``alternative_min_sep_deg`` away from every start before it
+    alternative_starts: int = 1
+    alternative_min_sep_deg: float = 25.0
+    # The winner maximises score + prior_weight * log p, where p is the network's probability of the
+    # result's bins (its belief): without it the flip start wins too often where the render scores
+    # nearly tie (session 9, benchmarks/trials.md). 0 = the scores alone.
+    prior_weight: float = 0.015
     render_px: int = 128  # side of the square render before cropping
     # Camera distance in bounding-sphere radii when it cannot be told from intrinsics and the box
     # (the middle of the training caches' 2.2-5).
@@ -44,15 +57,18 @@ class RefineConfig:
             raise ValueError(f"steps_deg must be positive, got {self.steps_deg}")
         if self.moves_per_step < 1 or self.render_px < 32 or not self.distance_radii > 1.0:
             raise ValueError("moves_per_step >= 1, render_px >= 32 and distance_radii > 1 are needed")
+        if self.alternative_starts < 0 or self.prior_weight < 0:
+            raise ValueError("alternative_starts and prior_weight must be >= 0")
 
 
 @dataclass
 class RefineResult:
     viewpoint: Viewpoint  # the refined viewpoint (allocentric, pfs-v1)
     score: float  # cosine of its render with the query (match features)
-    start_index: int  # which start it climbed from (0: the network's viewpoint, 1: its azimuth flip)
+    start: str  # which start it climbed from: "network", "azimuth flip" or "alternative"
     start_score: float  # the score of the network's viewpoint itself
     renders: int  # renders spent
+    log_prior: float = 0.0  # the network's log probability of the result's bins (0 without a prior)
 
 
 def can_refine(config) -> bool:
@@ -137,8 +153,29 @@ class Refiner:
             f = self.model.match_encoder(images.to(self.device)).float()
         return torch.nn.functional.normalize(f, dim=1).cpu()
 
-    def refine(self, mesh, query, start: Viewpoint, distance: float | None = None) -> RefineResult:
-        """Refine ``start`` for one query crop ``query`` [3, S, S] (float in [0, 1], the network's input)."""
+    def starts(self, start: Viewpoint, alternatives=()) -> list[tuple[str, Viewpoint]]:
+        """The search's starts: the network's viewpoint, its azimuth flip, then the first
+        ``alternative_starts`` of ``alternatives`` (best first) that lie far enough from all before."""
+        out = [("network", start)] + ([("azimuth flip", flipped(start))] if self.cfg.flip_start else [])
+        rots = [viewpoint_to_rotation(v) for _, v in out]
+        n_alt = 0
+        for alt in alternatives:
+            if n_alt >= self.cfg.alternative_starts:
+                break
+            Ra = viewpoint_to_rotation(alt)
+            if all(geodesic_error_deg(Ra, R) > self.cfg.alternative_min_sep_deg for R in rots):
+                out.append(("alternative", alt))
+                rots.append(Ra)
+                n_alt += 1
+        return out
+
+    def refine(self, mesh, query, start: Viewpoint, distance: float | None = None, alternatives=(),
+               log_prior=None) -> RefineResult:
+        """Refine ``start`` for one query crop ``query`` [3, S, S] (float in [0, 1], the network's input).
+
+        ``alternatives``: the network's next-best viewpoints, best first (more starts); ``log_prior``:
+        a function viewpoint -> the network's log probability of it, weighed by ``prior_weight`` in
+        choosing among the starts' results."""
         distance = float(distance or self.cfg.distance_radii)
         q = self.features(query[None].float())[0]
         renders = 0
@@ -148,11 +185,11 @@ class Refiner:
             renders += len(rotations)
             return (self.features(self.render_crops(mesh, rotations, distance)) @ q).numpy()
 
-        starts = [start] + ([flipped(start)] if self.cfg.flip_start else [])
-        start_R = [viewpoint_to_rotation(v) for v in starts]
+        starts = self.starts(start, alternatives)
+        start_R = [viewpoint_to_rotation(v) for _, v in starts]
         start_scores = score(start_R)
         best = None
-        for k, (R, s) in enumerate(zip(start_R, start_scores)):
+        for (kind, _), R, s in zip(starts, start_R, start_scores):
             cur_R, cur_s = R, float(s)
             for n, step in enumerate(self.cfg.steps_deg):
                 moves = _GRID_MOVES if n == 0 else _AXIS_MOVES
@@ -163,7 +200,10 @@ class Refiner:
                     if sc[j] <= cur_s:
                         break
                     cur_R, cur_s = cands[j], float(sc[j])
-            if best is None or cur_s > best[1]:
-                best = (cur_R, cur_s, k)
-        R, s, k = best
-        return RefineResult(rotation_to_viewpoint(R), s, k, float(start_scores[0]), renders)
+            vp = rotation_to_viewpoint(cur_R)
+            lp = float(log_prior(vp)) if log_prior is not None and self.cfg.prior_weight > 0 else 0.0
+            total = cur_s + self.cfg.prior_weight * lp
+            if best is None or total > best[0]:
+                best = (total, vp, cur_s, kind, lp)
+        _, vp, s, kind, lp = best
+        return RefineResult(vp, s, kind, float(start_scores[0]), renders, lp)

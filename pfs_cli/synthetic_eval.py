@@ -138,6 +138,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
 
     from .data.cache import load_cache_config
     from .data.dataset import select_views
+    from .refine import ALTERNATIVES_CONSIDERED, Refiner, can_refine
 
     tdir = Path(testset_dir)
     ts = _load_testset(tdir)
@@ -201,14 +202,11 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         return torch.stack([shape_feature(shape_of[int(ts["item"][i])], shift_deg, flip) for i in idx])
 
     refiner, meshes = None, {}
-    if refine:
-        from .refine import Refiner, can_refine
+    if refine and can_refine(mc):
+        from .render import Renderer
 
-        if can_refine(mc):
-            from .render import Renderer
-
-            refiner = Refiner(model, Renderer(), device=device, autocast=lambda: autocast_context(device, bf16))
-            entries = {e["id"]: e for e in json.loads((tdir / "testset_manifest.json").read_text())["entries"]}
+        refiner = Refiner(model, Renderer(), device=device, autocast=lambda: autocast_context(device, bf16))
+        entries = {e["id"]: e for e in json.loads((tdir / "testset_manifest.json").read_text())["entries"]}
 
     def mesh_of(it: int):
         from .mesh import load_mesh
@@ -220,7 +218,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
             meshes[it] = load_mesh(e["path"], up=e["up"])
         return meshes[it]
 
-    errs, preds, network_preds = [], [], []
+    errs, preds, network_preds, starts = [], [], [], []
     t0 = time.perf_counter()
     with torch.no_grad():
         for s in range(0, n, batch_size):
@@ -231,11 +229,13 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
                                                        antialias=True, align_corners=False)
             with autocast_context(device, bf16):
                 out = model.forward_tta(imgs, [shape_input(idx, sh, fl) for sh, fl in transforms], transforms)
-            dec = decode_viewpoints(out, mc, top_k=1)
+            dec = decode_viewpoints(out, mc, top_k=ALTERNATIVES_CONSIDERED if refiner is not None else 1)
             for j, (pred, gt) in enumerate(zip(dec.angles_deg, ts["angles_deg"][idx])):
                 network_preds.append([float(x) for x in pred])
                 if refiner is not None:
-                    r = refiner.refine(mesh_of(shape_of[int(ts["item"][idx[j]])]), imgs[j].float().cpu(), Viewpoint(*pred))
+                    r = refiner.refine(mesh_of(shape_of[int(ts["item"][idx[j]])]), imgs[j].float().cpu(), dec.viewpoint(j),
+                                       alternatives=dec.alternatives(j), log_prior=lambda v, j=j: dec.log_prior(j, v))
+                    starts.append(r.start)
                     v = r.viewpoint
                     pred = (v.azimuth_deg, v.elevation_deg, v.inplane_deg)
                 preds.append([float(x) for x in pred])
@@ -265,7 +265,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         # One record per sample, in test-set order: what was predicted against the truth (degrees).
         "samples": [{"index": i, "mesh": str(ts["ids"][int(ts["item"][i])]), "category": str(cats[i]),
                      "true_deg": [float(x) for x in ts["angles_deg"][i]], "pred_deg": preds[i],
-                     "network_pred_deg": network_preds[i],
+                     "network_pred_deg": network_preds[i], "refine_start": starts[i] if starts else None,
                      "err_deg": float(errs[i])} for i in range(n)],
     }
     if out_dir is not None:

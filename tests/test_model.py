@@ -232,6 +232,12 @@ def test_decode_top_k_alternatives():
     rec = dec.record(0)
     assert set(rec) == {"viewpoint", "confidence", "alternatives"} and len(rec["alternatives"]) == 4
     json.dumps(rec)
+    # the network's belief in a viewpoint: the log of the joint probability of its bins
+    for i in range(5):
+        alts = dec.alternatives(i)
+        assert len(alts) == 3 and alts[0] == Viewpoint(*dec.topk_angles_deg[i, 1])
+        for k, vp in enumerate([dec.viewpoint(i), *alts]):
+            assert dec.log_prior(i, vp) == pytest.approx(np.log(dec.topk_scores[i, k]), rel=1e-6)
 
 
 def test_decode_accepts_bf16_outputs():

@@ -39,7 +39,8 @@ def test_distance_from_box_and_config_checks():
     intr = Intrinsics(500.0, 500.0, 320.0, 240.0, 640, 480)
     assert distance_from_box((0, 0, 100, 50), intr, 3.5) == pytest.approx(10.0)  # 2 radii span 100 px
     assert distance_from_box((0, 0, 100, 50), None, 3.5) == 3.5
-    for bad in ({"steps_deg": ()}, {"steps_deg": (5.0, 0.0)}, {"moves_per_step": 0}, {"distance_radii": 1.0}):
+    for bad in ({"steps_deg": ()}, {"steps_deg": (5.0, 0.0)}, {"moves_per_step": 0}, {"distance_radii": 1.0},
+                {"alternative_starts": -1}, {"prior_weight": -0.1}):
         with pytest.raises(ValueError):
             RefineConfig(**bad)
 
@@ -87,7 +88,7 @@ def test_refinement_recovers_a_textured_render_from_a_start_20_deg_off(shipped, 
     e = geodesic_error_deg(viewpoint_to_rotation(r.viewpoint), R_true)
     # measured: 20.8 -> 4.5 and 23.6 -> 17.0 deg (the greedy search can stop in a local maximum)
     assert e_start > 20.0 and e < 0.75 * e_start, (e_start, e)
-    assert r.score > r.start_score and r.start_index == 0 and r.renders > 26
+    assert r.score > r.start_score and r.start == "network" and r.renders > 26
 
 
 def test_refinement_recovers_the_photo_viewpoint_from_a_start_20_deg_off(shipped, horse_path, one_torch_thread):
@@ -112,8 +113,44 @@ def test_refinement_turns_a_back_to_front_start_around(shipped, horse_path, one_
     crop = shipped.crops([img], [gt["bbox"]])[0].float()
     r = shipped.refiner.refine(load_mesh(horse_path), crop, flipped(truth),
                                distance_from_box(gt["bbox"], Intrinsics(**gt["intrinsics"]), 3.5))
-    assert r.start_index == 1  # the azimuth flip of the (wrong) start won
+    assert r.start == "azimuth flip"  # the azimuth flip of the (wrong) start won
     assert geodesic_error_deg(viewpoint_to_rotation(r.viewpoint), viewpoint_to_rotation(truth)) < 15.0
+
+
+def test_starts_are_the_network_its_flip_and_distinct_alternatives(shipped):
+    ref = shipped.refiner
+    vp = Viewpoint(40.0, 10.0, 0.0)
+    alts = [Viewpoint(50.0, 10.0, 0.0),  # 10 deg from the network's answer: skipped
+            Viewpoint(225.0, 5.0, 0.0),  # 16 deg from its flip: skipped
+            Viewpoint(130.0, 20.0, 0.0), Viewpoint(310.0, 0.0, 0.0)]
+    kinds = ref.starts(vp, alts)
+    assert [k for k, _ in kinds] == ["network", "azimuth flip", "alternative"]
+    assert kinds[2][1] == alts[2] and kinds[1][1] == flipped(vp)
+    from pfs_cli.refine import Refiner
+
+    two = Refiner(shipped.model, shipped.renderer, RefineConfig(flip_start=False, alternative_starts=2))
+    assert [v for _, v in two.starts(vp, alts)] == [vp, alts[1], alts[2]]  # no flip: 225 deg is distinct
+
+
+def test_an_alternative_start_and_the_prior_choose_the_result(shipped, horse_path, one_torch_thread):
+    from pfs_cli.mesh import load_mesh
+
+    img, gt = _photo(0)
+    truth = Viewpoint.from_dict(gt["viewpoint"])
+    R_true = viewpoint_to_rotation(truth)
+    crop = shipped.crops([img], [gt["bbox"]])[0].float()
+    mesh, d = load_mesh(horse_path), distance_from_box(gt["bbox"], Intrinsics(**gt["intrinsics"]), 3.5)
+    wrong = Viewpoint(truth.azimuth_deg + 90.0, truth.elevation_deg, truth.inplane_deg)  # side-on: neither it nor its flip
+    near = Viewpoint(truth.azimuth_deg - 12.0, truth.elevation_deg + 6.0, truth.inplane_deg)
+    r = shipped.refiner.refine(mesh, crop, wrong, d, alternatives=[near])
+    assert r.start == "alternative"
+    assert geodesic_error_deg(viewpoint_to_rotation(r.viewpoint), R_true) < 15.0
+    # a prior that believes only in the network's answer overrules the render scores
+    R_wrong = viewpoint_to_rotation(wrong)
+    r = shipped.refiner.refine(mesh, crop, wrong, d, alternatives=[near],
+                               log_prior=lambda v: 0.0 if geodesic_error_deg(viewpoint_to_rotation(v), R_wrong) < 60 else -100.0)
+    assert r.start == "network" and r.log_prior == 0.0
+    assert geodesic_error_deg(viewpoint_to_rotation(r.viewpoint), R_true) > 30.0
 
 
 def test_predict_reports_the_refinement_and_no_refine_turns_it_off(tmp_path, horse_path, monkeypatch, one_torch_thread):

@@ -31,6 +31,7 @@ derived from ORIGINAL_CHECKPOINT.md, UNVERIFIED against the Blender script).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -79,12 +80,28 @@ class DecodedViewpoints:
     confidence: np.ndarray  # [B, 3] softmax probability of the chosen bin, per angle
     topk_angles_deg: np.ndarray  # [B, K, 3] alternatives, best first (row 0 = the best viewpoint)
     topk_scores: np.ndarray  # [B, K] joint probability (product over the three angles), descending
+    # per angle, the softmax probabilities of its bins [B, n_bins] (the network's belief; refinement's prior)
+    bin_probs: tuple[np.ndarray, ...] = ()
 
     def __len__(self) -> int:
         return int(self.angles_deg.shape[0])
 
     def viewpoint(self, i: int) -> Viewpoint:
         return Viewpoint(*(float(v) for v in self.angles_deg[i]))
+
+    def alternatives(self, i: int) -> list[Viewpoint]:
+        """Sample ``i``'s alternatives after the best viewpoint, best first."""
+        return [Viewpoint(*(float(v) for v in a)) for a in self.topk_angles_deg[i][1:]]
+
+    def log_prior(self, i: int, vp: Viewpoint) -> float:
+        """log of the network's joint probability of the bins that hold ``vp`` (sample ``i``): the sum over
+        the three angles of the log softmax probability of the angle's bin (15-deg bins, so a coarse,
+        piecewise-constant belief)."""
+        if not self.bin_probs:
+            return 0.0
+        bin_size = 360.0 / self.bin_probs[0].shape[1]  # the azimuth bins span 360 deg
+        return float(sum(math.log(max(float(p[i, int(angle_to_bin(name, v, bin_size)[0])]), 1e-6))
+                         for name, p, v in zip(ANGLE_NAMES, self.bin_probs, (vp.azimuth_deg, vp.elevation_deg, vp.inplane_deg))))
 
     def record(self, i: int) -> dict:
         """JSON-ready result of sample ``i``: viewpoint, per-angle confidence, alternatives."""
@@ -136,6 +153,7 @@ def decode_viewpoints(outputs: dict[str, Tensor], config=None, top_k: int = 5) -
         confidence=torch.stack(conf, dim=1).cpu().numpy().astype(np.float64),
         topk_angles_deg=topk_angles,
         topk_scores=scores.cpu().numpy().astype(np.float64),
+        bin_probs=tuple(p.cpu().numpy().astype(np.float64) for p in probs),
     )
 
 
