@@ -1,6 +1,11 @@
 """Write benchmarks/accuracy.md from the outputs of benchmarks/run_accuracy.sh.
 
     python benchmarks/make_accuracy_md.py OUT_DIR      # OUT_DIR as given to run_accuracy.sh
+    python benchmarks/make_accuracy_md.py OUT_DIR --earlier DIR   # rows OUT_DIR lacks, from an earlier run
+
+``--earlier``: a folder of an earlier run's summaries (a copy of ``benchmarks/results/accuracy``) for the
+rows whose weights are not at hand: the files OUT_DIR lacks are taken from it, and the Baseline of its
+lmo-dev run when OUT_DIR's lmo-dev run has none. accuracy.md names each row taken so.
 
 Copies the small summaries into benchmarks/results/accuracy/ (never the photos or crops of the
 benchmark data) and writes the tables from them: nothing in accuracy.md is typed by hand.
@@ -46,9 +51,15 @@ def by_elevation_table(syn_mv: dict, lmo_report: Path) -> list[str]:
     return table_lines({"novel": syn_mv, "lmo-dev": json.loads(lmo_report.read_text())})
 
 
-def main(out_dir: str) -> None:
+def main(out_dir: str, earlier: str | None = None) -> None:
     src = Path(out_dir)
     RES.mkdir(parents=True, exist_ok=True)
+    reused = []  # files taken from the earlier run
+    if earlier:
+        for name in ("synthetic-baseline.json", "synthetic-pc.json"):
+            if not (src / name).exists() and (Path(earlier) / name).exists():
+                shutil.copy(Path(earlier) / name, src / name)
+                reused.append(name)
     for name in ("synthetic-mv.json", "synthetic-mv-random-shape.json", "synthetic-mv-bf16.json",
                  "synthetic-baseline.json", "lmo-dev.json", "lmo-time.txt", "synthetic-mv-no-tta.json",
                  "synthetic-mv-no-refine.json", "lmo-dev-no-refine.json", "lmo-time-no-refine.txt"):
@@ -72,6 +83,16 @@ def main(out_dir: str) -> None:
                      "mv-far-no-refine")
            if (RES / f"synthetic-{k}.json").exists()}
     lmo = json.loads((RES / "lmo-dev.json").read_text())
+    lmo_reused = []
+    if earlier and (Path(earlier) / "lmo-dev.json").exists():
+        old = json.loads((Path(earlier) / "lmo-dev.json").read_text())
+        for k, v in (old.get("baselines") or {}).items():
+            if k not in (lmo.get("baselines") or {}):
+                lmo.setdefault("baselines", {})[k] = v
+                lmo_reused.append(k)
+        if lmo_reused:
+            lmo.setdefault("reused_from_earlier_run", lmo_reused)
+            (RES / "lmo-dev.json").write_text(json.dumps(lmo, indent=1))
     t_all = (RES / "lmo-time.txt").read_text().strip()
     lmo_no_ref = json.loads((RES / "lmo-dev-no-refine.json").read_text())
     t_no_ref = (RES / "lmo-time-no-refine.txt").read_text().strip()
@@ -125,6 +146,10 @@ def main(out_dir: str) -> None:
                  f"{f(syn['mv-far-no-refine']['overall']['median_err_deg'])} deg." if "mv-far-no-refine" in syn else ".")]
         readme_rows.append(f"| Ours (MV), the same seen from far (weak perspective) | {f(fr['overall']['acc_pi6'])} | "
                            f"{f(fr['overall']['median_err_deg'])} |")
+    if reused or lmo_reused:
+        L += ["", "Taken from the earlier run (`--earlier`: weights not on the machine of this run; neither model "
+              "has a match encoder, so refinement does not change them): "
+              + ", ".join([f"`{n}`" for n in reused] + [f"the lmo-dev `{k}` row" for k in lmo_reused]) + "."]
     L += ["",
           "Targets of issue 6 for the default model: Ours (MV) >= 80% / <= 12 deg on novel objects, "
           "+10 points over the Baseline and over the random shape.", ""]
@@ -152,10 +177,13 @@ def main(out_dir: str) -> None:
              f"{f(mo.get('add_01d'))} | 25.5 (mean of 13 objects) |")
     L.append(f"| all instances | {lmo['n_instances']} | {f(lmo['acc_pi6'])} | {f(lmo['median_err_deg'])} | "
              f"{f(lmo['add_01d'])} | |")
-    L += ["", "Baselines in the same run (all instances):", "", "| method | Acc_pi/6 (%) | MedErr (deg) | ADD(-S)-0.1d (%) |",
+    L += ["", "Baselines in the same run (all instances)" + ("; rows marked (earlier run) come from the earlier run "
+          "given to make_accuracy_md.py:" if lmo_reused else ":"), "", "| method | Acc_pi/6 (%) | MedErr (deg) | ADD(-S)-0.1d (%) |",
           "|---|---|---|---|", f"| Ours (MV) | {f(lmo['acc_pi6'])} | {f(lmo['median_err_deg'])} | {f(lmo['add_01d'])} |"]
     for name, b in (lmo.get("baselines") or {}).items():
-        L.append(f"| {name} | {f(b.get('acc_pi6'))} | {f(b.get('median_err_deg'))} | {f(b.get('add_01d'))} |")
+        label = f"{name} (earlier run)" if name in lmo_reused else name
+        L.append(f"| {label} | {f(b.get('acc_pi6'))} | {f(b.get('median_err_deg'))} | {f(b.get('add_01d'))} |")
+    ran_baselines = [k for k in (lmo.get("baselines") or {}) if k not in lmo_reused]
     L += ["", "What differs from the paper's LINEMOD numbers: LM-O is the *occluded* scene (heavy clutter "
           "and occlusion, objects of 40-120 px), not LINEMOD's own test images; the paper trained on "
           "LINEMOD's real images (or ShapeNet renders), this model on synthetic renders of other objects "
@@ -164,7 +192,8 @@ def main(out_dir: str) -> None:
           f"Without refinement (`--no-refine`, test-time augmentation on): Acc_pi/6 {f(lmo_no_ref['acc_pi6'])}%, "
           f"MedErr {f(lmo_no_ref['median_err_deg'])} deg, ADD(-S)-0.1d {f(lmo_no_ref['add_01d'])}%, in {t_no_ref} "
           "for the model alone (the session-4 target of 2 minutes holds only without refinement). The run above "
-          f"took {t_all} with both baselines and the report (the random-shape baseline runs the predictor, "
+          f"took {t_all} with " + (" and ".join(f"the {k.replace('_', ' ')} baseline" for k in ran_baselines)
+                                   or "no baseline") + " and the report (the random-shape baseline runs the predictor, "
           "refinement included, again). Single runs on a shared machine: indicative only.", "",
           "## The shipped samples", "",
           "`pfs predict samples/photos/horse_NN.jpg samples/horse.obj --bbox <ground-truth box>` with the default "
@@ -201,4 +230,7 @@ def main(out_dir: str) -> None:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    args = sys.argv[1:]
+    if len(args) not in (1, 3) or (len(args) == 3 and args[1] != "--earlier"):
+        sys.exit("usage: python benchmarks/make_accuracy_md.py OUT_DIR [--earlier DIR]")
+    main(args[0], args[2] if len(args) == 3 else None)

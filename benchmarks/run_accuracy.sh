@@ -3,6 +3,8 @@
 #   bash benchmarks/run_accuracy.sh WEIGHTS.pt BASELINE.pt TESTSET_DIR LMO_DIR OUT_DIR
 #   PC=pc-weights.pt bash benchmarks/run_accuracy.sh ...   # also the point-cloud model's row
 #   FAR=far-testset bash benchmarks/run_accuracy.sh ...     # also the novel set seen from far (build-testset --distance)
+# BASELINE.pt "-": no Baseline weights at hand; its rows then come from an earlier run
+#   (python benchmarks/make_accuracy_md.py OUT --earlier DIR)
 set -euo pipefail
 W=${1:?weights}; B=${2:?baseline weights}; T=${3:?synthetic test set}; L=${4:?lmo-dev}; O=${5:?out dir}
 PFS=${PFS:-.venv/bin/pfs}
@@ -14,7 +16,12 @@ $PFS eval synthetic "$T" --weights "$W" --no-refine --json > "$O/synthetic-mv-no
 $PFS eval synthetic "$T" --weights "$W" --no-tta --no-refine --json > "$O/synthetic-mv-no-tta.json"
 $PFS eval synthetic "$T" --weights "$W" --random-shape --no-refine --out "$O/synthetic-mv-random-shape" --json > "$O/synthetic-mv-random-shape.json"
 $PFS eval synthetic "$T" --weights "$W" --bf16 --no-refine --json > "$O/synthetic-mv-bf16.json"
-$PFS eval synthetic "$T" --weights "$B" --out "$O/synthetic-baseline" --json > "$O/synthetic-baseline.json"
+if [ "$B" != "-" ]; then
+  $PFS eval synthetic "$T" --weights "$B" --out "$O/synthetic-baseline" --json > "$O/synthetic-baseline.json"
+  BL=(--baseline-weights "$B")
+else
+  BL=()
+fi
 if [ -n "${FAR:-}" ]; then
   $PFS eval synthetic "$FAR" --weights "$W" --json > "$O/synthetic-mv-far.json"
   $PFS eval synthetic "$FAR" --weights "$W" --no-refine --json > "$O/synthetic-mv-far-no-refine.json"
@@ -24,7 +31,7 @@ if [ -n "${PC:-}" ]; then
 fi
 /usr/bin/time -f "%e s wall" -o "$O/lmo-time.txt" \
   $PFS eval bop "$L" --objects 1,6,8,10 --min-visib 0.8 --box gt_visib --weights "$W" \
-    --baseline-weights "$B" --random-shape --out "$O/lmo-dev" --json > "$O/lmo-dev.json"
+    "${BL[@]}" --random-shape --out "$O/lmo-dev" --json > "$O/lmo-dev.json"
 /usr/bin/time -f "%e s wall" -o "$O/lmo-time-no-refine.txt" \
   $PFS eval bop "$L" --objects 1,6,8,10 --min-visib 0.8 --box gt_visib --weights "$W" --no-refine --json > "$O/lmo-dev-no-refine.json"
 for i in 00 01 02 03; do

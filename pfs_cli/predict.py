@@ -226,7 +226,7 @@ class Predictor:
             with torch.inference_mode(), self._autocast():
                 out = self.model.forward_tta(x, feats, transforms)
             # refinement also starts from the network's alternatives (the joint top-k does not depend on k)
-            dec = decode_viewpoints(out, self.config, top_k=max(top_k, ALTERNATIVES_CONSIDERED) if mesh else top_k)
+            dec = decode_viewpoints(out, self.config, top_k=max(top_k, ALTERNATIVES_CONSIDERED) if mesh is not None else top_k)
             for j in range(len(dec)):
                 i = s + j
                 rec, vp, refinement = dec.record(j), dec.viewpoint(j), None

@@ -1,0 +1,85 @@
+"""Time render-and-compare refinement per image, in-process, side by side with other searches.
+
+    python benchmarks/bench_refine.py --repeats 5 [--photos 00,01,02,03] [--threads 2]
+
+For each sample horse photo (ground-truth box and intrinsics from its JSON, as `pfs predict --bbox
+--intrinsics`) and each search, times `Predictor.predict` on one image with the shape embedding
+made beforehand, so the seconds are the network (8-pass TTA) plus the refinement. Searches, interleaved
+in each repeat so that load changes hit all alike:
+
+* ``default``: the shipped `RefineConfig()` (three starts, the network's prior);
+* ``session8``: the session-8 search (network and flip starts, the scores alone);
+* ``none``: `--no-refine`.
+
+Prints one JSON object: per search the median seconds per image over photos x repeats, the median
+renders, and the rotation error against each photo's ground truth (the same for every repeat).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--photos", default="00,01,02,03")
+    ap.add_argument("--threads", type=int, default=2)
+    a = ap.parse_args()
+
+    import numpy as np
+    import torch
+
+    torch.set_num_threads(a.threads)
+    from pfs_cli.camera import Intrinsics
+    from pfs_cli.images import load_image
+    from pfs_cli.mesh import load_mesh
+    from pfs_cli.pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
+    from pfs_cli.predict import Predictor
+    from pfs_cli.refine import RefineConfig, Refiner
+
+    mesh = load_mesh(ROOT / "samples" / "horse.obj")
+    searches = {"default": RefineConfig(), "session8": RefineConfig(alternative_starts=0, prior_weight=0.0)}
+    pred = {"none": Predictor(None, refine=False)}
+    for name, cfg in searches.items():
+        p = Predictor(None)
+        p._refiner = Refiner(p.model, p.renderer, cfg, device=p.device, autocast=p._autocast)
+        pred[name] = p
+    emb = pred["none"].embed_mesh(mesh)
+    photos = []
+    for k in a.photos.split(","):
+        gt = json.loads((ROOT / "samples" / "photos" / f"horse_{k}.json").read_text())
+        photos.append((k, load_image(ROOT / "samples" / "photos" / f"horse_{k}.jpg"), gt))
+    secs = {n: [] for n in pred}
+    renders = {n: [] for n in pred}
+    errs = {n: {} for n in pred}
+    for _ in range(a.repeats):
+        for k, img, gt in photos:
+            for name, p in pred.items():
+                t0 = time.perf_counter()
+                est = p.predict([img], [gt["bbox"]], emb, [Intrinsics(**gt["intrinsics"])], top_k=1)[0]
+                secs[name].append(time.perf_counter() - t0)
+                if est.refinement:
+                    renders[name].append(est.refinement["renders"])
+                errs[name][k] = round(geodesic_error_deg(viewpoint_to_rotation(est.viewpoint),
+                                                         viewpoint_to_rotation(Viewpoint.from_dict(gt["viewpoint"]))), 1)
+    out = {"threads": a.threads, "repeats": a.repeats, "photos": a.photos.split(","),
+           "load_average_at_end": list(np.round(__import__("os").getloadavg(), 2))}
+    for name in pred:
+        out[name] = {"median_s": round(statistics.median(secs[name]), 3),
+                     "min_s": round(min(secs[name]), 3), "max_s": round(max(secs[name]), 3),
+                     "median_renders": statistics.median(renders[name]) if renders[name] else 0,
+                     "err_deg": errs[name]}
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
