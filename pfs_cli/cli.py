@@ -280,7 +280,7 @@ TtaPassesOpt = Annotated[int, typer.Option("--tta-passes", help="Test-time passe
 
 RefineOpt = Annotated[bool, typer.Option("--refine/--no-refine", help="Refine each viewpoint by rendering the mesh "
                                          "around it and comparing with the crop (more accurate: benchmarks/accuracy.md; "
-                                         "about 230 grey renders, some 2-9 s per image on 2 cores: benchmarks/speed.md).")]
+                                         "about 360 grey renders, some 2-5 s per image on 2 cores: benchmarks/speed.md).")]
 
 
 def _check_tta_passes(tta_passes: int) -> None:

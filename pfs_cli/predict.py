@@ -241,10 +241,8 @@ class Predictor:
     def _refine(self, mesh, crop, dec, j: int, bbox, intr) -> tuple[Viewpoint, dict]:
         """Refine sample ``j`` of the decoded batch ``dec`` (its viewpoint, alternatives and bin beliefs)."""
         t0 = time.perf_counter()
-        vp = dec.viewpoint(j)
-        r = self.refiner.refine(mesh, crop, vp, distance_from_box(bbox, intr, self.refiner.cfg.distance_radii),
-                                alternatives=dec.alternatives(j), log_prior=lambda v: dec.log_prior(j, v))
-        return r.viewpoint, {"network_viewpoint": vp.as_dict(), "start": r.start,
+        r = self.refiner.refine_decoded(mesh, crop, dec, j, distance_from_box(bbox, intr, self.refiner.cfg.distance_radii))
+        return r.viewpoint, {"network_viewpoint": dec.viewpoint(j).as_dict(), "start": r.start,
                              "score": round(r.score, 4), "network_score": round(r.start_score, 4),
                              "log_prior": round(r.log_prior, 4),
                              "renders": r.renders, "seconds": round(time.perf_counter() - t0, 3)}

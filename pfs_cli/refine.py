@@ -169,6 +169,12 @@ class Refiner:
                 n_alt += 1
         return out
 
+    def refine_decoded(self, mesh, query, dec, j: int, distance: float | None = None) -> RefineResult:
+        """Refine sample ``j`` of a decoded batch (:class:`pfs_cli.model.decode.DecodedViewpoints`, decoded
+        with ``top_k >= ALTERNATIVES_CONSIDERED``): its viewpoint, its alternatives and its bin beliefs."""
+        return self.refine(mesh, query, dec.viewpoint(j), distance, alternatives=dec.alternatives(j),
+                           log_prior=lambda v: dec.log_prior(j, v))
+
     def refine(self, mesh, query, start: Viewpoint, distance: float | None = None, alternatives=(),
                log_prior=None) -> RefineResult:
         """Refine ``start`` for one query crop ``query`` [3, S, S] (float in [0, 1], the network's input).

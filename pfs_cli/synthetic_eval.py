@@ -233,8 +233,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
             for j, (pred, gt) in enumerate(zip(dec.angles_deg, ts["angles_deg"][idx])):
                 network_preds.append([float(x) for x in pred])
                 if refiner is not None:
-                    r = refiner.refine(mesh_of(shape_of[int(ts["item"][idx[j]])]), imgs[j].float().cpu(), dec.viewpoint(j),
-                                       alternatives=dec.alternatives(j), log_prior=lambda v, j=j: dec.log_prior(j, v))
+                    r = refiner.refine_decoded(mesh_of(shape_of[int(ts["item"][idx[j]])]), imgs[j].float().cpu(), dec, j)
                     starts.append(r.start)
                     v = r.viewpoint
                     pred = (v.azimuth_deg, v.elevation_deg, v.inplane_deg)
