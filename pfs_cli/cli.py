@@ -491,7 +491,7 @@ def predict_cmd(
             ests = predictor.predict([b[1] for b in batch], [b[2] for b in batch], emb,
                                      intrinsics=[b[4] for b in batch], top_k=top_k)
             net_ms = (time.perf_counter() - t_net) * 1000 / len(batch)
-            for (f, img, box, source, K), est in zip(batch, ests):
+            for (f, img, _box, source, K), est in zip(batch, ests):
                 rec = pose_record(est, image=str(f), image_size=img.size, mesh_source=mesh_source,
                                   weights_id=predictor.weights_id, bbox_source=source, intrinsics=K,
                                   intrinsics_source="given" if K is not None else None, up=up,
@@ -704,6 +704,41 @@ def _parse_distance(text: str | None) -> tuple[float, float] | None:
 DistanceOpt = Annotated[Optional[str], typer.Option(
     "--distance", help="Query camera distances MIN,MAX in bounding-sphere radii (default 2.2,5; far, e.g. 8,20: "
     "the weak perspective of most photos).")]
+
+
+@data_app.command("subset")
+@boundary
+def data_subset_cmd(
+    manifests: Annotated[list[Path], typer.Argument(help="Corpus manifests (JSON).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="The subset manifest to write.")],
+    ids: Annotated[Optional[Path], typer.Option("--ids", help="A list of mesh ids, one per line, kept in its order "
+                                                "(the fixed test sets: benchmarks/sets/).")] = None,
+    count: Annotated[Optional[list[str]], typer.Option("--count", help="SPLIT=N: N random meshes of that split "
+                                                       "(SPLIT=all: every one); repeatable; other splits are left out.")] = None,
+    max_faces: Annotated[Optional[int], typer.Option("--max-faces", help="Only meshes with at most this many faces.")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the random choice.")] = 0,
+):
+    """Write a manifest of some of the meshes: an id list, or a seeded random subset per split."""
+    from .data.corpora import Manifest, load_manifests, read_id_list, select_entries, write_manifest
+    from .errors import PfsError
+
+    if (ids is None) == (not count):
+        raise PfsError("give either --ids FILE or --count SPLIT=N (not both)")
+    counts = None
+    if count:
+        counts = {}
+        for c in count:
+            split, _, n = c.partition("=")
+            if split not in ("train", "val", "novel") or not (n == "all" or (n.isdigit() and int(n) > 0)):
+                raise PfsError(f"--count {c!r}: write SPLIT=N with SPLIT train, val or novel and N > 0 (or all)")
+            counts[split] = None if n == "all" else int(n)
+    entries = select_entries(load_manifests(manifests), ids=read_id_list(ids) if ids is not None else None,
+                             counts=counts, max_faces=max_faces, seed=seed)
+    corpora = sorted({e.corpus for e in entries})
+    man = Manifest(corpora[0] if len(corpora) == 1 else "subset", entries, seed=seed)
+    write_manifest(man, out)
+    split_counts = ", ".join(f"{k} {v}" for k, v in man.counts().items() if v)
+    _console().print(f"{len(entries)} meshes ({split_counts}) -> {out}")
 
 
 @data_app.command("build-cache")

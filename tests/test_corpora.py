@@ -190,3 +190,68 @@ def test_splits_are_fixed_and_hold_out_shares():
     assert 0.12 < share < 0.18 and 0.03 < s.count("val") / len(s) < 0.07
     assert assign_split("x", "Characters", 0, 0.0, 0.05, ("Vehicles", "Characters")) == "novel"
     assert s != [assign_split(i, "procedural", 1, 0.15, 0.05) for i in ids]  # the seed changes them
+
+
+def _manifest_of(tmp_path, name, n, split_of):
+    from pfs_cli.data.corpora import Manifest, MeshEntry
+
+    entries = [MeshEntry(f"{name}-{k}", name, f"seed {k}", f"/x/{name}-{k}.obj", "z", "CC0", "blob",
+                         split=split_of(k), faces=100 * (k + 1)) for k in range(n)]
+    return write_manifest(Manifest(name, entries), tmp_path / f"{name}.json")
+
+
+def test_subset_by_ids_keeps_the_list_order_and_names_missing_ids(tmp_path):
+    from pfs_cli.data.corpora import load_manifests, read_id_list, select_entries
+
+    a = _manifest_of(tmp_path, "aa", 5, lambda k: "novel")
+    b = _manifest_of(tmp_path, "bb", 5, lambda k: "val")
+    ids = tmp_path / "set.ids"
+    ids.write_text("# a comment line\nbb-3\naa-1  # why this one\n\naa-4\n")
+    assert read_id_list(ids) == ["bb-3", "aa-1", "aa-4"]
+    got = select_entries(load_manifests([a, b]), ids=read_id_list(ids))
+    assert [e.id for e in got] == ["bb-3", "aa-1", "aa-4"] and [e.split for e in got] == ["val", "novel", "novel"]
+    with pytest.raises(CorpusError, match="not in the manifests, e.g. zz-9"):
+        select_entries(load_manifests([a]), ids=["aa-1", "zz-9"])
+    ids.write_text("aa-1\naa-1\n")
+    with pytest.raises(CorpusError, match="listed twice"):
+        read_id_list(ids)
+
+
+def test_random_subset_is_seeded_per_split_and_caps_faces(tmp_path):
+    from pfs_cli.data.corpora import load_manifests, select_entries
+
+    man = _manifest_of(tmp_path, "aa", 40, lambda k: "val" if k % 4 == 0 else "train")
+    entries = load_manifests([man])
+    got = select_entries(entries, counts={"train": 10, "val": 3}, max_faces=3000, seed=0)
+    assert sum(e.split == "train" for e in got) == 10 and sum(e.split == "val" for e in got) == 3
+    assert all(e.faces <= 3000 for e in got)
+    assert [e.id for e in got] == [e.id for e in entries if e in got]  # manifest order
+    assert [e.id for e in got] == [e.id for e in select_entries(entries, counts={"val": 3, "train": 10},
+                                                               max_faces=3000, seed=0)]
+    assert [e.id for e in got] != [e.id for e in select_entries(entries, counts={"train": 10, "val": 3},
+                                                               max_faces=3000, seed=1)]
+    everything = select_entries(entries, counts={"val": None})
+    assert len(everything) == 10 and {e.split for e in everything} == {"val"}  # train left out
+    with pytest.raises(CorpusError, match="23 train meshes asked for; the manifests have 22 with at most 3000"):
+        select_entries(entries, counts={"train": 23}, max_faces=3000)
+
+
+def test_pfs_data_subset_command(tmp_path):
+    from typer.testing import CliRunner
+
+    from pfs_cli.cli import app
+
+    man = _manifest_of(tmp_path, "aa", 12, lambda k: "train" if k < 8 else "val")
+    out = tmp_path / "sub" / "aa.json"
+    res = CliRunner().invoke(app, ["data", "subset", str(man), "--count", "train=3", "--count", "val=all",
+                                   "--seed", "2", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    sub = load_manifest(out)
+    assert sub.corpus == "aa" and sub.counts() == {"train": 3, "val": 4, "novel": 0} and sub.seed == 2
+    ids = tmp_path / "x.ids"
+    ids.write_text("aa-9\naa-nope\n")
+    for args, msg in ((["--ids", str(ids)], "not in the manifests"), (["--count", "train=0"], "SPLIT=N"),
+                      ([], "either --ids"), (["--count", "test=3"], "SPLIT=N")):
+        bad = CliRunner().invoke(app, ["data", "subset", str(man), "--out", str(tmp_path / "bad.json"), *args])
+        assert bad.exit_code == 1 and msg in bad.output and "Traceback" not in bad.output
+        assert not (tmp_path / "bad.json").exists()

@@ -153,6 +153,55 @@ def load_manifests(paths) -> list[MeshEntry]:
     return out
 
 
+def read_id_list(path: str | os.PathLike) -> list[str]:
+    """Mesh ids, one per line, in order; blank lines and ``#`` comments are skipped."""
+    p = Path(path)
+    try:
+        lines = p.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise CorpusError(f"{p}: not a readable id list ({e})") from None
+    ids = [ln.split("#", 1)[0].strip() for ln in lines]
+    ids = [i for i in ids if i]
+    if not ids:
+        raise CorpusError(f"{p}: no mesh ids in it (one id per line)")
+    if len(set(ids)) != len(ids):
+        dup = next(i for i in ids if ids.count(i) > 1)
+        raise CorpusError(f"{p}: mesh id {dup} is listed twice")
+    return ids
+
+
+def select_entries(entries: list[MeshEntry], ids=None, counts: dict[str, int | None] | None = None,
+                   max_faces: int | None = None, seed: int = 0) -> list[MeshEntry]:
+    """A subset of manifest entries: the meshes of an id list, in its order, or a seeded random
+    subset with ``counts[split]`` meshes of each named split (``None``: all of them; splits not
+    named are left out) among those with at most ``max_faces`` faces, in manifest order.
+
+    The fixed test and validation sets are id lists (``benchmarks/sets/``); training subsets
+    are ``counts`` (docs/TRAINING.md)."""
+    if ids is not None:
+        by_id = {e.id: e for e in entries}
+        missing = [i for i in ids if i not in by_id]
+        if missing:
+            raise CorpusError(f"{len(missing)} listed mesh ids are not in the manifests, e.g. {', '.join(missing[:3])}")
+        return [by_id[i] for i in ids]
+    if not counts:
+        raise CorpusError("give an id list or the number of meshes per split (for example train=330)")
+    pool = [e for e in entries if max_faces is None or (e.faces is not None and e.faces <= max_faces)]
+    rng = np.random.default_rng(seed)
+    chosen: set[str] = set()
+    for split in sorted(counts):  # one draw per split, in a fixed order: the result depends on the seed only
+        cand = [e for e in pool if e.split == split]
+        n = counts[split]
+        if n is None:
+            chosen.update(e.id for e in cand)
+            continue
+        if n > len(cand):
+            cap = f" with at most {max_faces} faces" if max_faces is not None else ""
+            raise CorpusError(f"{n} {split} meshes asked for; the manifests have {len(cand)}{cap}")
+        chosen.update(cand[i].id for i in rng.permutation(len(cand))[:n])
+    return [e for e in entries if e.id in chosen]
+
+
 # --- splits ------------------------------------------------------------------------------------
 
 
