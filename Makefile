@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PFS := $(VENV)/bin/pfs
 DEMO := out/demo
 
-.PHONY: setup gl demo test test-slow bench clean
+.PHONY: setup gl demo test test-slow lint bench clean
 
 setup: gl $(VENV)/.installed
 
@@ -30,6 +30,9 @@ test: setup
 
 test-slow: setup
 	$(PY) -m pytest -q -m slow
+
+lint: setup
+	$(VENV)/bin/ruff check pfs_cli weights_tools tests benchmarks docs/make_figures.py
 
 clean:
 	rm -rf out .pytest_cache

@@ -140,7 +140,7 @@ def bench_model(args) -> dict:
                          "pc": torch.rand(b, 3, mc.n_points), "none": None}[enc]
                 t = targets_from_angles(torch.rand(b) * 360, torch.rand(b) * 60 - 10, torch.rand(b) * 20 - 10)
                 cpu = []
-                for i in range(args.steps):
+                for _ in range(args.steps):
                     c0 = time.process_time()
                     with autocast_context("cpu", bf16):
                         out = m(x, shape=shape)

@@ -295,7 +295,7 @@ def plot_per_object(summary: dict, path) -> str:
         p.axes([g + 0.5 for g in range(len(groups))], range(0, 101, 20), labels)
         nb = len(methods)
         bw = 0.8 / nb
-        for m, (name, s) in enumerate(methods):
+        for m, (_name, s) in enumerate(methods):
             color = PALETTE[m % len(PALETTE)]
             for g, o in enumerate(groups):
                 v = s.get("mean_over_objects", {}).get(key) if o == "mean" else s["per_object"].get(o, {}).get(key)

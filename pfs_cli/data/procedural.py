@@ -64,7 +64,7 @@ def make_shape(seed: int, min_parts: int = 2, max_parts: int = 6):
     n = int(rng.integers(min_parts, max_parts + 1))
     symmetric = bool(rng.random() < SYMMETRIC_SHARE)
     parts, kinds = [], []
-    for j in range(n):
+    for _ in range(n):
         kind = PRIMITIVES[int(rng.integers(len(PRIMITIVES)))]
         m = _primitive(rng, kind)
         T = np.eye(4)
