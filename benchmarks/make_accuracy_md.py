@@ -83,6 +83,23 @@ def main(out_dir: str, earlier: str | None = None) -> None:
                      "mv-far-no-refine")
            if (RES / f"synthetic-{k}.json").exists()}
     lmo = json.loads((RES / "lmo-dev.json").read_text())
+    # the Baseline on lmo-dev: a run of its own (run_accuracy.sh writes lmo-dev-baseline.json)
+    if (src / "lmo-dev-baseline.json").exists():
+        shutil.copy(src / "lmo-dev-baseline.json", RES / "lmo-dev-baseline.json")
+    else:
+        (RES / "lmo-dev-baseline.json").unlink(missing_ok=True)
+    lmo_separate = []
+    if (RES / "lmo-dev-baseline.json").exists() and "baseline" not in (lmo.get("baselines") or {}):
+        b = json.loads((RES / "lmo-dev-baseline.json").read_text())
+        if b["n_instances"] != lmo["n_instances"] or b["filter"] != lmo["filter"]:
+            raise SystemExit("lmo-dev-baseline.json was run on other instances than lmo-dev.json")
+        keep = ("weights", "tta", "tta_passes", "refine", "n_instances", "acc_pi6", "median_err_deg", "add_01d",
+                "median_add", "n_no_translation", "per_object", "mean_over_objects")
+        lmo.setdefault("baselines", {})["baseline"] = {
+            "description": "the Baseline weights in a run of their own, same instances (lmo-dev-baseline.json)",
+            **{k: b.get(k) for k in keep}}
+        lmo_separate.append("baseline")
+        (RES / "lmo-dev.json").write_text(json.dumps(lmo, indent=1))
     lmo_reused = []
     if earlier and (Path(earlier) / "lmo-dev.json").exists():
         old = json.loads((Path(earlier) / "lmo-dev.json").read_text())
@@ -105,7 +122,9 @@ def main(out_dir: str, earlier: str | None = None) -> None:
          "the second). Weights: `%s` (sha256 `%s`), trained by `pfs train --config` with, in turn,"
          " `benchmarks/train_configs/%s` (each starts from the one before);"
          % (w["name"], str(w["sha256"])[:16], "`, `".join(STAGE_CONFIGS)),
-         "Baseline: `benchmarks/train_configs/baseline.json`. Budgets and what was tried: [trials.md](trials.md).",
+         "Baseline: `benchmarks/train_configs/baseline.json`%s; PC: `pc.json`%s (neither ships: they are the "
+         "comparisons). Budgets and what was tried: [trials.md](trials.md)."
+         % tuple(f" (sha256 `{str(syn[k]['weights'].get('sha256'))[:16]}`)" if k in syn else "" for k in ("baseline", "pc")),
          "Test-time augmentation (`--tta`, the default of `pfs predict` and `pfs eval`: %s) and render-and-compare "
          "refinement (`--refine`, the default: docs/OUTPUT.md, `pfs_cli/refine.py`) are on unless a row says "
          "otherwise; neither applies to the Baseline and PC models (no views, no match encoder)."
@@ -160,7 +179,9 @@ def main(out_dir: str, earlier: str | None = None) -> None:
     L += [
           "## Real photos: lmo-dev (`pfs eval bop`)", "",
           "```sh", "pfs eval bop ../shared/data/lmo-dev --objects 1,6,8,10 --min-visib 0.8 --box gt_visib \\",
-          "    --weights WEIGHTS --baseline-weights BASELINE --random-shape --out OUT", "```", "",
+          "    --weights WEIGHTS --random-shape --out OUT",
+          "pfs eval bop ../shared/data/lmo-dev --objects 1,6,8,10 --min-visib 0.8 --box gt_visib --weights BASELINE",
+          "```", "",
           f"{lmo['n_instances']} instances (visib_fract >= 0.8, ground-truth visible boxes, as the paper). "
           "Translation for ADD: estimated from the box, the intrinsics and the mesh (pfs predicts a rotation). "
           "Eggbox (10) is symmetric: ADD-S and the symmetry-aware rotation error. "
@@ -177,13 +198,14 @@ def main(out_dir: str, earlier: str | None = None) -> None:
              f"{f(mo.get('add_01d'))} | 25.5 (mean of 13 objects) |")
     L.append(f"| all instances | {lmo['n_instances']} | {f(lmo['acc_pi6'])} | {f(lmo['median_err_deg'])} | "
              f"{f(lmo['add_01d'])} | |")
-    L += ["", "Baselines in the same run (all instances)" + ("; rows marked (earlier run) come from the earlier run "
-          "given to make_accuracy_md.py:" if lmo_reused else ":"), "", "| method | Acc_pi/6 (%) | MedErr (deg) | ADD(-S)-0.1d (%) |",
+    L += ["", "Baselines on the same instances (all instances; the Baseline in a run of its own)"
+          + ("; rows marked (earlier run) come from the earlier run given to make_accuracy_md.py:" if lmo_reused
+             else ":"), "", "| method | Acc_pi/6 (%) | MedErr (deg) | ADD(-S)-0.1d (%) |",
           "|---|---|---|---|", f"| Ours (MV) | {f(lmo['acc_pi6'])} | {f(lmo['median_err_deg'])} | {f(lmo['add_01d'])} |"]
     for name, b in (lmo.get("baselines") or {}).items():
         label = f"{name} (earlier run)" if name in lmo_reused else name
         L.append(f"| {label} | {f(b.get('acc_pi6'))} | {f(b.get('median_err_deg'))} | {f(b.get('add_01d'))} |")
-    ran_baselines = [k for k in (lmo.get("baselines") or {}) if k not in lmo_reused]
+    ran_baselines = [k for k in (lmo.get("baselines") or {}) if k not in lmo_reused + lmo_separate]
     L += ["", "What differs from the paper's LINEMOD numbers: LM-O is the *occluded* scene (heavy clutter "
           "and occlusion, objects of 40-120 px), not LINEMOD's own test images; the paper trained on "
           "LINEMOD's real images (or ShapeNet renders), this model on synthetic renders of other objects "

@@ -5,33 +5,27 @@
 #   FAR=far-testset bash benchmarks/run_accuracy.sh ...     # also the novel set seen from far (build-testset --distance)
 # BASELINE.pt "-": no Baseline weights at hand; its rows then come from an earlier run
 #   (python benchmarks/make_accuracy_md.py OUT --earlier DIR)
+#   ONLY=baselines bash benchmarks/run_accuracy.sh ...      # only the Baseline (and PC=) rows, into OUT_DIR
+#     beside the files of an earlier full run of the same WEIGHTS (the model rows are not re-run)
 set -euo pipefail
 W=${1:?weights}; B=${2:?baseline weights}; T=${3:?synthetic test set}; L=${4:?lmo-dev}; O=${5:?out dir}
 PFS=${PFS:-.venv/bin/pfs}
 mkdir -p "$O"
 # test-time augmentation (--tta, 8 passes over shape shifts and mirrors) and render-and-compare
 # refinement (--refine) are the defaults of every command
+if [ "${ONLY:-}" != "baselines" ]; then
 $PFS eval synthetic "$T" --weights "$W" --out "$O/synthetic-mv" --json > "$O/synthetic-mv.json"
 $PFS eval synthetic "$T" --weights "$W" --no-refine --json > "$O/synthetic-mv-no-refine.json"
 $PFS eval synthetic "$T" --weights "$W" --no-tta --no-refine --json > "$O/synthetic-mv-no-tta.json"
 $PFS eval synthetic "$T" --weights "$W" --random-shape --no-refine --out "$O/synthetic-mv-random-shape" --json > "$O/synthetic-mv-random-shape.json"
 $PFS eval synthetic "$T" --weights "$W" --bf16 --no-refine --json > "$O/synthetic-mv-bf16.json"
-if [ "$B" != "-" ]; then
-  $PFS eval synthetic "$T" --weights "$B" --out "$O/synthetic-baseline" --json > "$O/synthetic-baseline.json"
-  BL=(--baseline-weights "$B")
-else
-  BL=()
-fi
 if [ -n "${FAR:-}" ]; then
   $PFS eval synthetic "$FAR" --weights "$W" --json > "$O/synthetic-mv-far.json"
   $PFS eval synthetic "$FAR" --weights "$W" --no-refine --json > "$O/synthetic-mv-far-no-refine.json"
 fi
-if [ -n "${PC:-}" ]; then
-  $PFS eval synthetic "$T" --weights "$PC" --out "$O/synthetic-pc" --json > "$O/synthetic-pc.json"
-fi
 /usr/bin/time -f "%e s wall" -o "$O/lmo-time.txt" \
   $PFS eval bop "$L" --objects 1,6,8,10 --min-visib 0.8 --box gt_visib --weights "$W" \
-    "${BL[@]}" --random-shape --out "$O/lmo-dev" --json > "$O/lmo-dev.json"
+    --random-shape --out "$O/lmo-dev" --json > "$O/lmo-dev.json"
 /usr/bin/time -f "%e s wall" -o "$O/lmo-time-no-refine.txt" \
   $PFS eval bop "$L" --objects 1,6,8,10 --min-visib 0.8 --box gt_visib --weights "$W" --no-refine --json > "$O/lmo-dev-no-refine.json"
 for i in 00 01 02 03; do
@@ -39,3 +33,13 @@ for i in 00 01 02 03; do
     --bbox "$(python3 -c "import json;print(','.join(map(str,json.load(open('samples/photos/horse_$i.json'))['bbox'])))")" \
     --json > "$O/horse_$i.json"
 done
+fi
+# The Baseline (no shape: neither views nor a match encoder, so no refinement) on both sets; on lmo-dev
+# as the only predictor of its own run, on the same instances as the model's run above
+if [ "$B" != "-" ]; then
+  $PFS eval synthetic "$T" --weights "$B" --out "$O/synthetic-baseline" --json > "$O/synthetic-baseline.json"
+  $PFS eval bop "$L" --objects 1,6,8,10 --min-visib 0.8 --box gt_visib --weights "$B" --json > "$O/lmo-dev-baseline.json"
+fi
+if [ -n "${PC:-}" ]; then
+  $PFS eval synthetic "$T" --weights "$PC" --out "$O/synthetic-pc" --json > "$O/synthetic-pc.json"
+fi
