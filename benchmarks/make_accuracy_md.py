@@ -132,7 +132,8 @@ def main(out_dir: str, earlier: str | None = None) -> None:
          "## Novel objects, synthetic (`pfs eval synthetic`)", "",
          f"{syn['mv']['testset']['n_samples']} samples of {syn['mv']['testset']['n_meshes']} held-out meshes "
          f"(seed {syn['mv']['testset']['seed']}; Sweet Home 3D Vehicles and Characters held out whole, held-out "
-         "pybullet and procedural shapes; textures and backgrounds not used in training). Acc_pi/6 (%) / MedErr (deg):", "",
+         "pybullet and procedural shapes; textures and backgrounds not used in training). The meshes, in order: "
+         "`benchmarks/sets/novel80.ids`; its header has the commands that rebuild the set. Acc_pi/6 (%) / MedErr (deg):", "",
          "| method | " + " | ".join(cats) + " | mean over categories | all samples |",
          "|---|" + "---|" * (len(cats) + 2)]
     rows = [("Baseline (no shape)", "baseline"), ("Ours (PC)", "pc"), ("Ours (MV)", "mv"),
