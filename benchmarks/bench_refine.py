@@ -9,6 +9,7 @@ in each repeat so that load changes hit all alike:
 
 * ``default``: the shipped `RefineConfig()` (three starts, the network's prior);
 * ``session8``: the session-8 search (network and flip starts, the scores alone);
+* ``default-bf16``: the default search with `--bf16` (bf16 autocast for the network and the match features);
 * ``none``: `--no-refine`.
 
 Prints one JSON object: per search the median seconds per image over photos x repeats, the median
@@ -53,6 +54,7 @@ def main() -> None:
         p = Predictor(None)
         p._refiner = Refiner(p.model, p.renderer, cfg, device=p.device, autocast=p._autocast)
         pred[name] = p
+    pred["default-bf16"] = Predictor(None, bf16=True)
     emb = pred["none"].embed_mesh(mesh)
     photos = []
     for k in a.photos.split(","):
