@@ -10,6 +10,8 @@ ap.add_argument("--shard", type=int, default=0); ap.add_argument("--nshards", ty
 ap.add_argument("--limit", type=int, default=0)
 ap.add_argument("--steps", default="10,5,2.5,1.25"); ap.add_argument("--moves", type=int, default=5)
 ap.add_argument("--mirror", action="store_true"); ap.add_argument("--alts", type=int, default=0)
+# session 10: only the starts (az, -el, ip) and (az + 180, -el, ip) instead of network / flip / alternatives
+ap.add_argument("--el-mirror", action="store_true")
 ap.add_argument("--distance", type=float, default=3.5); ap.add_argument("--render-px", type=int, default=128)
 a = ap.parse_args()
 torch.set_num_threads(1)
@@ -61,8 +63,10 @@ for i in range(n):
         return f.numpy()
     vp0 = Viewpoint(*map(float, net["angles"][i]))
     starts = [vp0, flipped(vp0)]
-    R0 = viewpoint_to_rotation(vp0)
-    for alt in net["topk"][i][1:]:
+    if a.el_mirror:
+        starts = [Viewpoint(vp0.azimuth_deg, -vp0.elevation_deg, vp0.inplane_deg),
+                  Viewpoint(vp0.azimuth_deg + 180.0, -vp0.elevation_deg, vp0.inplane_deg)]
+    for alt in ([] if a.el_mirror else net["topk"][i][1:]):
         if len(starts) >= 2 + a.alts: break
         Ra = viewpoint_to_rotation(Viewpoint(*map(float, alt)))
         if all(geodesic_error_deg(Ra, viewpoint_to_rotation(s)) > 25 for s in starts):
