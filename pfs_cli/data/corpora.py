@@ -132,7 +132,7 @@ def load_manifest(path: str | os.PathLike) -> Manifest:
     try:
         d = json.loads(p.read_text())
     except FileNotFoundError:
-        raise CorpusError(f"{p}: no such manifest; build it with `pfs data build-cache`") from None
+        raise CorpusError(f"{p}: no such manifest; write it with `pfs data build-corpora` (or `pfs data subset`)") from None
     except (OSError, json.JSONDecodeError) as e:
         raise CorpusError(f"{p}: not a readable manifest ({e})") from None
     if d.get("version") != MANIFEST_VERSION:
