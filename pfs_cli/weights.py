@@ -35,6 +35,7 @@ from torch import Tensor, nn
 
 from pfs_cli.errors import PfsError
 from pfs_cli.model.posenet import ModelConfig, PoseNet
+from pfs_cli.model.encoders import MatchComparator
 from pfs_cli.pose import CONVENTION_ID
 
 FORMAT_NAME = "pfs-weights"
@@ -67,6 +68,8 @@ class LoadedWeights:
     config: ModelConfig
     manifest: dict[str, Any]
     path: Path
+    # the refinement's fine-tuned comparator (its own file, named in the manifest), or None
+    comparator: MatchComparator | None = None
 
     @property
     def id(self) -> WeightsId:
@@ -269,7 +272,71 @@ def load_weights(name_or_path: str | os.PathLike | None = None, device: str | to
     check_state_dict_matches(model, state, path)
     model.load_state_dict(state, strict=True)
     model.eval().to(device)
-    return LoadedWeights(model=model, config=config, manifest=manifest, path=path)
+    comparator = load_comparator(manifest, path, verify_hash=verify_hash)
+    if comparator is not None:
+        comparator.to(device)
+    return LoadedWeights(model=model, config=config, manifest=manifest, path=path, comparator=comparator)
+
+
+COMPARATOR_KEY = "refine_comparator"
+
+
+def comparator_path(weights_path: str | os.PathLike) -> Path:
+    """``<dir>/<stem>.comparator.pt`` beside ``<dir>/<stem>.pt``."""
+    p = Path(weights_path)
+    return p.with_name(p.stem + ".comparator" + WEIGHTS_SUFFIX)
+
+
+def load_comparator(manifest: dict[str, Any], weights_path: str | os.PathLike,
+                    verify_hash: bool = True) -> MatchComparator | None:
+    """The refinement comparator that the manifest names (``refine_comparator``), checked and loaded
+    strictly; None when the manifest names none."""
+    entry = manifest.get(COMPARATOR_KEY)
+    if entry is None:
+        return None
+    mp = manifest_path(weights_path)
+    if not isinstance(entry, dict) or not {"file", "sha256", "first_block"} <= set(entry):
+        raise WeightsError(f"{mp}: '{COMPARATOR_KEY}' needs file, sha256 and first_block; restore the original .json")
+    path = Path(weights_path).parent / str(entry["file"])
+    if not path.is_file():
+        raise WeightsError(f"{path}: the comparator file named in {mp.name} is missing; keep it beside the weights")
+    if verify_hash and file_sha256(path) != entry["sha256"]:
+        raise WeightsError(f"{path}: sha256 does not match {mp.name}'s {COMPARATOR_KEY}; the file is corrupt or "
+                           "not the one the manifest describes: restore it")
+    try:
+        with _skip_random_init():
+            comparator = MatchComparator(int(entry["first_block"]))
+    except (TypeError, ValueError) as e:
+        raise WeightsError(f"{mp}: invalid {COMPARATOR_KEY} first_block ({e}); restore the original .json") from None
+    state = read_state_dict(path)
+    check_state_dict_matches(comparator, state, path)
+    comparator.load_state_dict(state, strict=True)
+    return comparator.eval()
+
+
+def save_comparator(comparator: MatchComparator, weights_path: str | os.PathLike, provenance: dict[str, Any],
+                    metrics: dict[str, Any] | None = None) -> Path:
+    """Write ``comparator`` (float16) beside the weight file and name it in the weights' manifest
+    (both atomically; the network's file and sha256 are unchanged). Returns the comparator's path."""
+    manifest = read_manifest(weights_path)
+    path = comparator_path(weights_path)
+    state = {k: (v.half() if v.is_floating_point() else v).detach().cpu().contiguous().clone()
+             for k, v in comparator.state_dict().items()}
+    _atomic_write_bytes(path, lambda f: torch.save(state, f))
+    manifest[COMPARATOR_KEY] = {
+        "file": path.name,
+        "sha256": file_sha256(path),
+        "size_bytes": path.stat().st_size,
+        "first_block": comparator.first_block,
+        "n_parameters": count_parameters(comparator),
+        "storage_dtype": "float16",
+        "provenance": dict(provenance),
+        "metrics": dict(metrics or {}),
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+    text = json.dumps(manifest, indent=2, sort_keys=False) + "\n"
+    _atomic_write_bytes(manifest_path(weights_path), lambda f: f.write(text.encode("utf-8")))
+    return path
 
 
 @contextlib.contextmanager

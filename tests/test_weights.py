@@ -263,3 +263,45 @@ def test_cli_module_entry_point():
     r = subprocess.run([sys.executable, "-m", "weights_tools", "--help"], capture_output=True, text=True,
                        timeout=60, cwd=repo)
     assert r.returncode == 0 and "convert-original" in r.stdout
+
+
+def test_refinement_comparator_round_trip_and_refusals(tmp_path):
+    """A comparator saved beside the weights is named in their manifest, loads with them (hash checked) and
+    scores with its own blocks; a corrupt or missing comparator file is refused in one line."""
+    from pfs_cli.model.encoders import MatchComparator
+
+    cfg = ModelConfig(**{**TINY, "encoder": "mv", "fusion": "match", "match_skip": True,
+                         "match_encoder": "effnet_lite0", "match_size_px": 64, "match_grid": 2})
+    path = W.make_random_weights(tmp_path / "m.pt", cfg, seed=1, name="cmp-test", kind="smoke")
+    plain = W.load_weights(path)
+    assert plain.comparator is None
+    net_sha = plain.manifest["sha256"]
+    enc = plain.model.match_encoder
+    images = torch.rand(3, 3, 32, 32)
+    start = MatchComparator.from_match_encoder(enc, first_block=13).eval()
+    with torch.no_grad():  # a comparator copied from the encoder scores exactly as the encoder does
+        assert torch.allclose(start(enc, images), torch.nn.functional.normalize(enc(images), dim=1), atol=1e-6)
+        for p in start.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+        want = start(enc, images)
+    cp = W.save_comparator(start, path, {"kind": "smoke"}, {"val_mean_top_angle": 1.0})
+    assert cp == tmp_path / "m.comparator.pt"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.comparator.pt", "m.json", "m.pt"]
+    loaded = W.load_weights(path)
+    entry = loaded.manifest["refine_comparator"]
+    assert loaded.manifest["sha256"] == net_sha and entry["sha256"] == W.file_sha256(cp)
+    assert entry["first_block"] == 13 and entry["metrics"] == {"val_mean_top_angle": 1.0}
+    with torch.no_grad():
+        got = loaded.comparator(loaded.model.match_encoder, images)
+    assert torch.allclose(got, want, atol=5e-3)  # float16 storage
+    assert not torch.allclose(got, torch.nn.functional.normalize(enc(images), dim=1), atol=5e-3)
+    bad = bytearray(cp.read_bytes())
+    bad[len(bad) // 2] ^= 0xFF
+    cp.write_bytes(bytes(bad))
+    with pytest.raises(W.WeightsError) as e:
+        W.load_weights(path)
+    assert "m.comparator.pt" in one_line_error(e) and "sha256" in str(e.value)
+    cp.unlink()
+    with pytest.raises(W.WeightsError) as e:
+        W.load_weights(path)
+    assert "missing" in one_line_error(e)

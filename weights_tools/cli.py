@@ -40,6 +40,10 @@ def verify(
     wid = loaded.id
     typer.echo(f"ok: {loaded.path} name={wid.name} sha256={wid.sha256} "
                f"parameters={count_parameters(loaded.model)} (hash checked, strict load)")
+    if loaded.comparator is not None:
+        entry = loaded.manifest["refine_comparator"]
+        typer.echo(f"ok: {loaded.path.parent / entry['file']} refinement comparator sha256={entry['sha256']} "
+                   f"parameters={count_parameters(loaded.comparator)} (hash checked, strict load)")
 
 
 @app.command()

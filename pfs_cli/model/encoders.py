@@ -111,11 +111,61 @@ class SpatialMatchEncoder(nn.Module):
     def out_dim(self) -> int:
         return self.net.map_channels * self.grid * self.grid
 
-    def forward(self, images: Tensor) -> Tensor:
+    def trunk_input(self, images: Tensor) -> Tensor:
+        """Images [N, 3, H, W] in [0, 1] -> the trunk's input: grey, resized to ``size_px``, normalised."""
         from .efficientnet import signed_norm
 
         grey = (images * images.new_tensor([0.299, 0.587, 0.114]).view(3, 1, 1)).sum(-3, keepdim=True)
         x = F.interpolate(grey, size=(self.size_px, self.size_px), mode="bilinear", align_corners=False,
                           antialias=True)
-        fmap = self.net.forward_map(signed_norm(x).expand(-1, 3, -1, -1))
+        return signed_norm(x).expand(-1, 3, -1, -1)
+
+    def forward(self, images: Tensor) -> Tensor:
+        fmap = self.net.forward_map(self.trunk_input(images))
         return F.adaptive_avg_pool2d(fmap, self.grid).flatten(1)
+
+
+class MatchComparator(nn.Module):
+    """The refinement's comparator: the match trunk with its blocks from ``first_block`` on replaced by
+    copies fine-tuned to score renders near the true rotation above renders farther from it.
+
+    The pose network's match features were trained to pick the nearest of 24 views, 30-60 deg apart;
+    the refinement's search compares renders a few degrees apart, where they are noisy (benchmarks/trials.md,
+    session 10: the truth scored lower than the found rotation in 98% of hits). Only the copies are stored
+    (its own small weight file, named in the network's manifest); the blocks before ``first_block`` are the
+    network's own, shared and frozen. :meth:`forward` gives unit features like ``SpatialMatchEncoder``'s.
+    """
+
+    def __init__(self, first_block: int = 11):
+        super().__init__()
+        from .efficientnet import EfficientNetLite0
+
+        if not 1 <= first_block < MATCH_TRUNK_BLOCKS:
+            raise ValueError(f"first_block must be in 1..{MATCH_TRUNK_BLOCKS - 1}, got {first_block}")
+        self.first_block = int(first_block)
+        self.top = nn.Sequential(*list(EfficientNetLite0(n_blocks=MATCH_TRUNK_BLOCKS)._blocks)[first_block:])
+
+    @classmethod
+    def from_match_encoder(cls, encoder: SpatialMatchEncoder, first_block: int = 11) -> MatchComparator:
+        """A comparator that starts as the encoder itself (copies of its blocks), for fine-tuning."""
+        m = cls(first_block)
+        m.top.load_state_dict(nn.Sequential(*list(encoder.net._blocks)[first_block:]).state_dict())
+        return m
+
+    def bottom(self, encoder: SpatialMatchEncoder, trunk_input: Tensor) -> Tensor:
+        """The shared, frozen part: the encoder's stem and blocks before ``first_block``."""
+        net = encoder.net
+        if net._conv_stem.weight.is_contiguous(memory_format=torch.channels_last):
+            trunk_input = trunk_input.contiguous(memory_format=torch.channels_last)
+        x = F.relu6(net._bn0(net._conv_stem(trunk_input)))
+        for block in net._blocks[: self.first_block]:
+            x = block(x)
+        return x
+
+    def head(self, encoder: SpatialMatchEncoder, bottom_map: Tensor) -> Tensor:
+        """The fine-tuned blocks, pooled to the encoder's grid -> unit features [N, C * grid * grid]."""
+        fmap = self.top(bottom_map)
+        return F.normalize(F.adaptive_avg_pool2d(fmap, encoder.grid).flatten(1).float(), dim=1)
+
+    def forward(self, encoder: SpatialMatchEncoder, images: Tensor) -> Tensor:
+        return self.head(encoder, self.bottom(encoder, encoder.trunk_input(images)))
