@@ -69,6 +69,8 @@ class Predictor:
         import torch
 
         self.model, self.config, self.device = lw.model.to(memory_format=torch.channels_last), lw.config, device
+        # the refinement's fine-tuned comparator, if the weights name one
+        self.comparator = None if lw.comparator is None else lw.comparator.to(memory_format=torch.channels_last)
         prov = lw.manifest.get("provenance", {}) or {}
         self.weights_id = {**lw.id.as_dict(), "kind": str(prov.get("kind", "unknown"))}
         self.trained = self.weights_id["kind"] not in ("random init", "smoke")
@@ -103,7 +105,8 @@ class Predictor:
     @property
     def refiner(self):
         if self._refiner is None:
-            self._refiner = Refiner(self.model, self.renderer, device=self.device, autocast=self._autocast)
+            self._refiner = Refiner(self.model, self.renderer, device=self.device, autocast=self._autocast,
+                                    comparator=self.comparator)
         return self._refiner
 
     # -- shape ------------------------------------------------------------------------------
@@ -244,7 +247,7 @@ class Predictor:
         r = self.refiner.refine_decoded(mesh, crop, dec, j, distance_from_box(bbox, intr, self.refiner.cfg.distance_radii))
         return r.viewpoint, {"network_viewpoint": dec.viewpoint(j).as_dict(), "start": r.start,
                              "score": round(r.score, 4), "network_score": round(r.start_score, 4),
-                             "log_prior": round(r.log_prior, 4),
+                             "log_prior": round(r.log_prior, 4), "scorer": r.scorer,
                              "renders": r.renders, "seconds": round(time.perf_counter() - t0, 3)}
 
     def _place(self, vp, rec, bbox, intr, emb, R_orig2canon) -> PoseEstimate:

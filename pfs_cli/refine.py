@@ -48,6 +48,11 @@ class RefineConfig:
     # nearly tie (session 9, benchmarks/trials.md). 0 = the scores alone.
     prior_weight: float = 0.015
     render_px: int = 128  # side of the square render before cropping
+    # With a fine-tuned comparator (pfs_cli.model.encoders.MatchComparator, named in the weights'
+    # manifest): "search" scores the whole search with it; "polish" searches with the network's match
+    # features and then climbs the comparator's score from the chosen result at ``polish_steps_deg``.
+    comparator_use: str = "polish"
+    polish_steps_deg: tuple[float, ...] = (5.0, 2.5, 1.25)
     # Camera distance in bounding-sphere radii when it cannot be told from intrinsics and the box
     # (the middle of the training caches' 2.2-5).
     distance_radii: float = 3.5
@@ -57,6 +62,8 @@ class RefineConfig:
             raise ValueError(f"steps_deg must be positive, got {self.steps_deg}")
         if self.moves_per_step < 1 or self.render_px < 32 or not self.distance_radii > 1.0:
             raise ValueError("moves_per_step >= 1, render_px >= 32 and distance_radii > 1 are needed")
+        if self.comparator_use not in ("search", "polish"):
+            raise ValueError(f"comparator_use must be 'search' or 'polish', got {self.comparator_use!r}")
         if self.alternative_starts < 0 or self.prior_weight < 0:
             raise ValueError("alternative_starts and prior_weight must be >= 0")
 
@@ -66,9 +73,12 @@ class RefineResult:
     viewpoint: Viewpoint  # the refined viewpoint (allocentric, pfs-v1)
     score: float  # cosine of its render with the query (match features)
     start: str  # which start it climbed from: "network", "azimuth flip" or "alternative"
-    start_score: float  # the score of the network's viewpoint itself
+    start_score: float  # the score of the network's viewpoint itself (the comparator's after a polish)
     renders: int  # renders spent
     log_prior: float = 0.0  # the network's log probability of the result's bins (0 without a prior)
+    # what scored: "match features" (the network's), "comparator" (the whole search) or
+    # "match features + comparator polish" (``score`` is then the comparator's)
+    scorer: str = "match features"
 
 
 def can_refine(config) -> bool:
@@ -116,10 +126,13 @@ class Refiner:
     """Scores renders of a mesh against a query crop with a PoseNet's match encoder."""
 
     def __init__(self, model, renderer, config: RefineConfig | None = None, device: str = "cpu",
-                 autocast=None):
+                 autocast=None, comparator=None):
         if not can_refine(model.config):
             raise ValueError("refinement needs a model with match_encoder 'effnet_lite0'")
         self.model, self.renderer, self.device = model, renderer, device
+        # a fine-tuned :class:`pfs_cli.model.encoders.MatchComparator` for the scores, or None: the
+        # network's own match features
+        self.comparator = comparator
         self.cfg = config or RefineConfig()
         self.crop_context = float(model.config.crop_context)
         self.crop_px = int(model.config.image_size_px)
@@ -142,14 +155,17 @@ class Refiner:
                                                  self.crop_px)))
         return torch.from_numpy(np.stack(out)).permute(0, 3, 1, 2).float().div_(255.0)
 
-    def features(self, images):
-        """Unit-length match features [N, D] of crops [N, 3, S, S] in [0, 1]."""
+    def features(self, images, comparator: bool | None = None):
+        """Unit-length match features [N, D] of crops [N, 3, S, S] in [0, 1]: the comparator's when there
+        is one (``comparator`` None or True), else the network's match encoder's."""
         import contextlib
 
         import torch
 
         ctx = self._autocast() if self._autocast is not None else contextlib.nullcontext()
         with torch.inference_mode(), ctx:
+            if self.comparator is not None and comparator is not False:
+                return self.comparator(self.model.match_encoder, images.to(self.device)).float().cpu()
             f = self.model.match_encoder(images.to(self.device)).float()
         return torch.nn.functional.normalize(f, dim=1).cpu()
 
@@ -183,33 +199,53 @@ class Refiner:
         a function viewpoint -> the network's log probability of it, weighed by ``prior_weight`` in
         choosing among the starts' results."""
         distance = float(distance or self.cfg.distance_radii)
-        q = self.features(query[None].float())[0]
+        polish = self.comparator is not None and self.cfg.comparator_use == "polish"
+        # the search's scorer: the comparator, unless it only polishes
+        search_with_comparator = self.comparator is not None and not polish
+        q = self.features(query[None].float(), search_with_comparator)[0]
         renders = 0
 
-        def score(rotations):
-            nonlocal renders
-            renders += len(rotations)
-            return (self.features(self.render_crops(mesh, rotations, distance)) @ q).numpy()
+        def scorer(q, comparator):
+            def score(rotations):
+                nonlocal renders
+                renders += len(rotations)
+                return (self.features(self.render_crops(mesh, rotations, distance), comparator) @ q).numpy()
+            return score
 
+        score = scorer(q, search_with_comparator)
         starts = self.starts(start, alternatives)
         start_R = [viewpoint_to_rotation(v) for _, v in starts]
         start_scores = score(start_R)
         best = None
         for (kind, _), R, s in zip(starts, start_R, start_scores):
-            cur_R, cur_s = R, float(s)
-            for n, step in enumerate(self.cfg.steps_deg):
-                moves = _GRID_MOVES if n == 0 else _AXIS_MOVES
-                for _ in range(self.cfg.moves_per_step):
-                    cands = [move(cur_R, m, step) for m in moves]
-                    sc = score(cands)
-                    j = int(np.argmax(sc))
-                    if sc[j] <= cur_s:
-                        break
-                    cur_R, cur_s = cands[j], float(sc[j])
+            cur_R, cur_s = self._climb(R, float(s), score, self.cfg.steps_deg, grid_first=True)
             vp = rotation_to_viewpoint(cur_R)
             lp = float(log_prior(vp)) if log_prior is not None and self.cfg.prior_weight > 0 else 0.0
             total = cur_s + self.cfg.prior_weight * lp
             if best is None or total > best[0]:
-                best = (total, vp, cur_s, kind, lp)
-        _, vp, s, kind, lp = best
-        return RefineResult(vp, s, kind, float(start_scores[0]), renders, lp)
+                best = (total, cur_R, cur_s, kind, lp)
+        _, R, s, kind, lp = best
+        network_score = float(start_scores[0])
+        if polish:  # climb the comparator's score from the chosen result
+            pscore = scorer(self.features(query[None].float(), True)[0], True)
+            s_R, network_score = (float(x) for x in pscore([R, start_R[0]]))  # both on the comparator's scale
+            R, s = self._climb(R, s_R, pscore, self.cfg.polish_steps_deg, grid_first=False)
+            vp = rotation_to_viewpoint(R)
+            lp = float(log_prior(vp)) if log_prior is not None and self.cfg.prior_weight > 0 else 0.0
+        used = "match features + comparator polish" if polish else "comparator" if search_with_comparator \
+            else "match features"
+        return RefineResult(rotation_to_viewpoint(R), s, kind, network_score, renders, lp, used)
+
+    def _climb(self, R, s: float, score, steps_deg, grid_first: bool):
+        """Greedy ascent of ``score`` from rotation ``R`` (score ``s``): at each step size at most
+        ``moves_per_step`` accepted moves, the first size over the 26 grid moves if ``grid_first``."""
+        for n, step in enumerate(steps_deg):
+            moves = _GRID_MOVES if (n == 0 and grid_first) else _AXIS_MOVES
+            for _ in range(self.cfg.moves_per_step):
+                cands = [move(R, m, step) for m in moves]
+                sc = score(cands)
+                j = int(np.argmax(sc))
+                if sc[j] <= s:
+                    break
+                R, s = cands[j], float(sc[j])
+        return R, s

@@ -143,13 +143,14 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     tdir = Path(testset_dir)
     ts = _load_testset(tdir)
     info = json.loads((tdir / "testset.json").read_text())
+    comparator = None
     if isinstance(weights, PoseNet):
         model, wid = weights, {"name": "in-memory model", "sha256": None}
     else:
         from pfs_cli.weights import load_weights
 
         lw = load_weights(weights, device=device)
-        model, wid = lw.model, lw.id.as_dict()
+        model, wid, comparator = lw.model, lw.id.as_dict(), lw.comparator
     model = model.to(device).eval()
     mc = model.config
     cc = load_cache_config(tdir / "cache")
@@ -205,7 +206,8 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     if refine and can_refine(mc):
         from .render import Renderer
 
-        refiner = Refiner(model, Renderer(), device=device, autocast=lambda: autocast_context(device, bf16))
+        refiner = Refiner(model, Renderer(), device=device, autocast=lambda: autocast_context(device, bf16),
+                          comparator=comparator)
         entries = {e["id"]: e for e in json.loads((tdir / "testset_manifest.json").read_text())["entries"]}
 
     def mesh_of(it: int):

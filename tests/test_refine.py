@@ -40,7 +40,7 @@ def test_distance_from_box_and_config_checks():
     assert distance_from_box((0, 0, 100, 50), intr, 3.5) == pytest.approx(10.0)  # 2 radii span 100 px
     assert distance_from_box((0, 0, 100, 50), None, 3.5) == 3.5
     for bad in ({"steps_deg": ()}, {"steps_deg": (5.0, 0.0)}, {"moves_per_step": 0}, {"distance_radii": 1.0},
-                {"alternative_starts": -1}, {"prior_weight": -0.1}):
+                {"alternative_starts": -1}, {"prior_weight": -0.1}, {"comparator_use": "rank"}):
         with pytest.raises(ValueError):
             RefineConfig(**bad)
 
@@ -130,6 +130,45 @@ def test_starts_are_the_network_its_flip_and_distinct_alternatives(shipped):
 
     two = Refiner(shipped.model, shipped.renderer, RefineConfig(flip_start=False, alternative_starts=2))
     assert [v for _, v in two.starts(vp, alts)] == [vp, alts[1], alts[2]]  # no flip: 225 deg is distinct
+
+
+def test_a_comparator_scores_the_search_or_polishes_its_result(shipped, horse_path, one_torch_thread):
+    """With a comparator, 'search' scores every render with it and 'polish' climbs its score after the
+    network-feature search; a comparator that copies the match encoder changes nothing in 'search'."""
+    import torch
+
+    from pfs_cli.mesh import load_mesh
+    from pfs_cli.model.encoders import MatchComparator
+    from pfs_cli.refine import Refiner
+
+    img, gt = _photo(0)
+    truth = Viewpoint.from_dict(gt["viewpoint"])
+    crop = shipped.crops([img], [gt["bbox"]])[0].float()
+    mesh, d = load_mesh(horse_path), distance_from_box(gt["bbox"], Intrinsics(**gt["intrinsics"]), 3.5)
+    start = Viewpoint(truth.azimuth_deg + 15.0, truth.elevation_deg - 5.0, truth.inplane_deg)
+    model = shipped.model
+    plain = Refiner(model, shipped.renderer).refine(mesh, crop, start, d)
+    copy = MatchComparator.from_match_encoder(model.match_encoder).eval()
+    same = Refiner(model, shipped.renderer, RefineConfig(comparator_use="search"), comparator=copy).refine(
+        mesh, crop, start, d)
+    assert same.viewpoint == plain.viewpoint and same.renders == plain.renders
+    assert same.score == pytest.approx(plain.score, abs=1e-6)
+    assert (plain.scorer, same.scorer) == ("match features", "comparator")
+    other = MatchComparator.from_match_encoder(model.match_encoder).eval()
+    with torch.no_grad():
+        for p in other.parameters():
+            p.mul_(1.0 + 0.2 * torch.randn_like(p))
+    pol = Refiner(model, shipped.renderer, RefineConfig(comparator_use="polish"), comparator=other)
+    r = pol.refine(mesh, crop, start, d)
+    assert r.scorer == "match features + comparator polish"
+    assert r.renders > plain.renders  # the polish's renders on top of the same search
+    q = pol.features(crop[None], True)[0]
+
+    def at(v):
+        return float(pol.features(pol.render_crops(mesh, [viewpoint_to_rotation(v)], d), True)[0] @ q)
+
+    # the polish only climbs: its result scores at least the search's result under the comparator
+    assert r.score == pytest.approx(at(r.viewpoint), abs=1e-4) and r.score >= at(plain.viewpoint) - 1e-6
 
 
 def test_an_alternative_start_and_the_prior_choose_the_result(shipped, horse_path, one_torch_thread):
