@@ -12,6 +12,8 @@ ap.add_argument("--steps", default="10,5,2.5,1.25"); ap.add_argument("--moves", 
 ap.add_argument("--mirror", action="store_true"); ap.add_argument("--alts", type=int, default=0)
 # session 10: only the starts (az, -el, ip) and (az + 180, -el, ip) instead of network / flip / alternatives
 ap.add_argument("--el-mirror", action="store_true")
+# session 11: score with a trained comparator head (cmp_train.py) on the match trunk's features
+ap.add_argument("--head", default="")
 ap.add_argument("--distance", type=float, default=3.5); ap.add_argument("--render-px", type=int, default=128)
 a = ap.parse_args()
 torch.set_num_threads(1)
@@ -41,6 +43,15 @@ ts = dict(np.load(tdir / "testset.npz")); net = dict(np.load(a.out.replace(".jso
 entries = {e["id"]: e for e in json.loads((tdir / "testset_manifest.json").read_text())["entries"]}
 model = load_weights("pfs-mv-default").model.eval()
 R = Refiner(model, Renderer(), RefineConfig(render_px=a.render_px))
+if a.head:
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("cmp_head", str(Path(__file__).with_name("cmp_head.py")))
+    cmp_head = importlib.util.module_from_spec(spec); spec.loader.exec_module(cmp_head)
+    comparator = cmp_head.load_comparator(a.head, model)
+    def _features(images):
+        with torch.inference_mode():
+            return comparator(images)
+    R.features = _features
 steps = [float(s) for s in a.steps.split(",")]
 n = len(ts["images"]) if not a.limit else a.limit
 out = open(a.out, "a")
