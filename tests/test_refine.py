@@ -205,6 +205,7 @@ def test_predict_reports_the_refinement_and_no_refine_turns_it_off(tmp_path, hor
     jsonschema.validate(rec, SCHEMA)
     ref = rec["refinement"]
     assert ref["renders"] > 26 and ref["score"] >= ref["network_score"]
+    assert ref["scorer"] == "match features + comparator polish"  # the shipped weights' comparator
     # the reported pose is the refined one, within 30 deg of the ground truth (egocentric, file frame)
     err = geodesic_error_deg(np.asarray(rec["R_obj2cam"]), np.asarray(gt["R_obj2cam"]))
     assert err < 30.0, err

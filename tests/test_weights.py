@@ -193,6 +193,11 @@ def test_shipped_weights_hash_and_strict_load(name):
     assert loaded.id.sha256 == W.file_sha256(loaded.path)
     assert loaded.path.stat().st_size <= 50e6  # issue 6: the package's default weights stay <= 50 MB
     assert all(p.dtype == torch.float32 for p in loaded.model.parameters())
+    if name == W.DEFAULT_WEIGHTS_NAME:  # the refinement's comparator ships beside it (session 11)
+        assert loaded.comparator is not None and not loaded.comparator.training
+        entry = loaded.manifest["refine_comparator"]
+        assert entry["sha256"] == W.file_sha256(loaded.path.parent / entry["file"])
+        assert loaded.path.stat().st_size + entry["size_bytes"] <= 50e6
 
 
 def test_fp16_storage_halves_the_file_and_loads_as_float32(tiny_weights, tmp_path):
