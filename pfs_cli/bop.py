@@ -738,6 +738,8 @@ def run_bop_eval(
         "weights": getattr(predictor, "weights_id", None),
         "tta": getattr(predictor, "tta", None),
         "tta_passes": getattr(predictor, "tta_passes", None),
+        "refine_comparator_sha256": getattr(predictor, "comparator_sha256", None)
+        if getattr(predictor, "refine", False) else None,
         "refine": getattr(predictor, "refine", None),
         "crop_context": getattr(getattr(predictor, "config", None), "crop_context", None),
         "filter": {"objects": ds.eval_obj_ids, "min_visib": ds.min_visib},

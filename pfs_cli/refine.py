@@ -12,8 +12,12 @@ viewpoint, the same viewpoint turned 180 deg in azimuth, and the network's best 
 elsewhere. The winner is the result with the highest score plus a small weight times the network's log
 probability of it: render scores alone let the flip win too often where they nearly tie.
 
+Weights that ship a comparator (:class:`pfs_cli.model.encoders.MatchComparator`, the default's do) then
+polish the winner: a finer climb of the comparator's score, whose features were fine-tuned to rank renders
+a few degrees apart, where the match features are noisy (session 11).
+
 Renders are grey, shaded from a depth-only pass like the views (several times faster than lit renders
-on llvmpipe). Measured in benchmarks/trials.md (sessions 8 and 9) and benchmarks/accuracy.md.
+on llvmpipe). Measured in benchmarks/trials.md (sessions 8, 9 and 11) and benchmarks/accuracy.md.
 """
 
 from __future__ import annotations
