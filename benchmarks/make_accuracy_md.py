@@ -56,7 +56,12 @@ def main(out_dir: str, earlier: str | None = None) -> None:
     RES.mkdir(parents=True, exist_ok=True)
     reused = []  # files taken from the earlier run
     if earlier:
-        for name in ("synthetic-baseline.json", "synthetic-pc.json"):
+        # rows that do not refine (Baseline, PC, the model with --no-refine): what a run of the refined rows
+        # only (ONLY=refined of run_accuracy.sh) leaves to the earlier run
+        for name in ("synthetic-baseline.json", "synthetic-pc.json", "synthetic-mv-no-refine.json",
+                     "synthetic-mv-no-tta.json", "synthetic-mv-random-shape.json", "synthetic-mv-bf16.json",
+                     "synthetic-mv-far-no-refine.json", "lmo-dev-no-refine.json", "lmo-time-no-refine.txt",
+                     "lmo-dev-baseline.json"):
             if not (src / name).exists() and (Path(earlier) / name).exists():
                 shutil.copy(Path(earlier) / name, src / name)
                 reused.append(name)
@@ -167,9 +172,11 @@ def main(out_dir: str, earlier: str | None = None) -> None:
         readme_rows.append(f"| Ours (MV), the same seen from far (weak perspective) | {f(fr['overall']['acc_pi6'])} | "
                            f"{f(fr['overall']['median_err_deg'])} |")
     if reused or lmo_reused:
-        L += ["", "Taken from the earlier run (`--earlier`: weights not on the machine of this run; neither model "
-              "has a match encoder, so refinement does not change them): "
-              + ", ".join([f"`{n}`" for n in reused] + [f"the lmo-dev `{k}` row" for k in lmo_reused]) + "."]
+        L += ["", "Taken from the earlier run (`--earlier`), unchanged files of rows that do not refine (the "
+              "Baseline and PC have no match encoder; the others run with `--no-refine`), so the refinement "
+              "of this run does not change them: " + ", ".join(f"`{n}`" for n in reused) + "."
+              + (" Also the lmo-dev " + ", ".join(f"`{k}`" for k in lmo_reused) + " row, refined with the "
+                 "earlier run's refinement (it was not re-run)." if lmo_reused else "")]
     L += ["",
           "Targets of issue 6 for the default model: Ours (MV) >= 80% / <= 12 deg on novel objects, "
           "+10 points over the Baseline and over the random shape.", ""]

@@ -7,13 +7,22 @@
 #   (python benchmarks/make_accuracy_md.py OUT --earlier DIR)
 #   ONLY=baselines bash benchmarks/run_accuracy.sh ...      # only the Baseline (and PC=) rows, into OUT_DIR
 #     beside the files of an earlier full run of the same WEIGHTS (the model rows are not re-run)
+#   ONLY=refined FAR=... bash benchmarks/run_accuracy.sh WEIGHTS - ...  # only the rows that refine (novel, far,
+#     lmo-dev without the random shape, the horses), after a change to the refinement alone; then
+#     python benchmarks/make_accuracy_md.py OUT_DIR --earlier EARLIER_OUT_DIR for the rest
 set -euo pipefail
 W=${1:?weights}; B=${2:?baseline weights}; T=${3:?synthetic test set}; L=${4:?lmo-dev}; O=${5:?out dir}
 PFS=${PFS:-.venv/bin/pfs}
 mkdir -p "$O"
 # test-time augmentation (--tta, 8 passes over shape shifts and mirrors) and render-and-compare
 # refinement (--refine) are the defaults of every command
-if [ "${ONLY:-}" != "baselines" ]; then
+if [ "${ONLY:-}" = "refined" ]; then
+$PFS eval synthetic "$T" --weights "$W" --out "$O/synthetic-mv" --json > "$O/synthetic-mv.json"
+if [ -n "${FAR:-}" ]; then $PFS eval synthetic "$FAR" --weights "$W" --json > "$O/synthetic-mv-far.json"; fi
+/usr/bin/time -f "%e s wall" -o "$O/lmo-time.txt" \
+  $PFS eval bop "$L" --objects 1,6,8,10 --min-visib 0.8 --box gt_visib --weights "$W" --out "$O/lmo-dev" --json > "$O/lmo-dev.json"
+fi
+if [ "${ONLY:-}" != "baselines" ] && [ "${ONLY:-}" != "refined" ]; then
 $PFS eval synthetic "$T" --weights "$W" --out "$O/synthetic-mv" --json > "$O/synthetic-mv.json"
 $PFS eval synthetic "$T" --weights "$W" --no-refine --json > "$O/synthetic-mv-no-refine.json"
 $PFS eval synthetic "$T" --weights "$W" --no-tta --no-refine --json > "$O/synthetic-mv-no-tta.json"
@@ -28,6 +37,8 @@ fi
     --random-shape --out "$O/lmo-dev" --json > "$O/lmo-dev.json"
 /usr/bin/time -f "%e s wall" -o "$O/lmo-time-no-refine.txt" \
   $PFS eval bop "$L" --objects 1,6,8,10 --min-visib 0.8 --box gt_visib --weights "$W" --no-refine --json > "$O/lmo-dev-no-refine.json"
+fi
+if [ "${ONLY:-}" != "baselines" ]; then
 for i in 00 01 02 03; do
   $PFS predict samples/photos/horse_$i.jpg samples/horse.obj --weights "$W" --no-overlay \
     --bbox "$(python3 -c "import json;print(','.join(map(str,json.load(open('samples/photos/horse_$i.json'))['bbox'])))")" \
