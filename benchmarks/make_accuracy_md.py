@@ -251,7 +251,9 @@ def main(out_dir: str, earlier: str | None = None) -> None:
         bl = (lmo.get("baselines") or {})
         lm = (f"Real photos, lmo-dev ({lmo['n_instances']} instances of 4 objects never trained on, ground-truth "
               f"boxes): Ours (MV) Acc_pi/6 {f(lmo['acc_pi6'])}%, MedErr {f(lmo['median_err_deg'])} deg; "
-              + "; ".join(f"{k.replace('_', ' ')} {f(v.get('acc_pi6'))}%" for k, v in bl.items()) + ".")
+              + "; ".join(f"{k.replace('_', ' ')} {f(v.get('acc_pi6'))}%"
+                          + (" (earlier run)" if k in (lmo.get("reused_from_earlier_run") or []) else "")
+                          for k, v in bl.items()) + ".")
         block = "\n".join([a, "", f"Novel objects, synthetic ({syn['mv']['testset']['n_samples']} samples of "
                            f"{syn['mv']['testset']['n_meshes']} held-out meshes), all samples:", "",
                            *readme_rows, "", lm, "", b])
