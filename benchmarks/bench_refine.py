@@ -7,9 +7,10 @@ For each sample horse photo (ground-truth box and intrinsics from its JSON, as `
 made beforehand, so the seconds are the network (8-pass TTA) plus the refinement. Searches, interleaved
 in each repeat so that load changes hit all alike:
 
-* ``default``: the shipped `RefineConfig()` (three starts, the network's prior);
-* ``session8``: the session-8 search (network and flip starts, the scores alone);
-* ``default-bf16``: the default search with `--bf16` (bf16 autocast for the network and the match features);
+* ``default``: the shipped refinement (three starts, the network's prior, then the comparator's polish);
+* ``no-comparator``: the same search without the comparator's polish (session 10's default);
+* ``session8``: the session-8 search (network and flip starts, the scores alone, no comparator);
+* ``default-bf16``: the default with `--bf16` (bf16 autocast for the network, the features and the comparator);
 * ``none``: `--no-refine`.
 
 Prints one JSON object: per search the median seconds per image over photos x repeats, the median
@@ -48,9 +49,9 @@ def main() -> None:
     from pfs_cli.refine import RefineConfig, Refiner
 
     mesh = load_mesh(ROOT / "samples" / "horse.obj")
-    searches = {"default": RefineConfig(), "session8": RefineConfig(alternative_starts=0, prior_weight=0.0)}
-    pred = {"none": Predictor(None, refine=False)}
-    for name, cfg in searches.items():
+    searches = {"no-comparator": RefineConfig(), "session8": RefineConfig(alternative_starts=0, prior_weight=0.0)}
+    pred = {"none": Predictor(None, refine=False), "default": Predictor(None)}
+    for name, cfg in searches.items():  # Refiners without the comparator
         p = Predictor(None)
         p._refiner = Refiner(p.model, p.renderer, cfg, device=p.device, autocast=p._autocast)
         pred[name] = p
