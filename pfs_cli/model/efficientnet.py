@@ -103,11 +103,13 @@ class EfficientNetLite0(nn.Module):
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
-    def forward_map(self, x: Tensor) -> Tensor:
-        """[B, 3, H, W] -> feature map [B, C, H / s, W / s] after the last block."""
+    def forward_map(self, x: Tensor, n_blocks: int | None = None) -> Tensor:
+        """[B, 3, H, W] -> feature map [B, C, H / s, W / s] after the last block (or after the first
+        ``n_blocks`` blocks)."""
         if self._conv_stem.weight.is_contiguous(memory_format=torch.channels_last) and x.dim() == 4:
             x = x.contiguous(memory_format=torch.channels_last)
-        return self._blocks(F.relu6(self._bn0(self._conv_stem(x))))
+        blocks = self._blocks if n_blocks is None else self._blocks[:n_blocks]
+        return blocks(F.relu6(self._bn0(self._conv_stem(x))))
 
     def forward_features(self, x: Tensor) -> Tensor:
         """[B, 3, H, W] -> pooled features [B, 1280] (full network only)."""

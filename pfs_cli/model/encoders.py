@@ -154,13 +154,7 @@ class MatchComparator(nn.Module):
 
     def bottom(self, encoder: SpatialMatchEncoder, trunk_input: Tensor) -> Tensor:
         """The shared, frozen part: the encoder's stem and blocks before ``first_block``."""
-        net = encoder.net
-        if net._conv_stem.weight.is_contiguous(memory_format=torch.channels_last):
-            trunk_input = trunk_input.contiguous(memory_format=torch.channels_last)
-        x = F.relu6(net._bn0(net._conv_stem(trunk_input)))
-        for block in net._blocks[: self.first_block]:
-            x = block(x)
-        return x
+        return encoder.net.forward_map(trunk_input, n_blocks=self.first_block)
 
     def head(self, encoder: SpatialMatchEncoder, bottom_map: Tensor) -> Tensor:
         """The fine-tuned blocks, pooled to the encoder's grid -> unit features [N, C * grid * grid]."""
