@@ -653,6 +653,39 @@ def train_cmd(
                      f"weights {summary.get('weights')}")
 
 
+@app.command("train-comparator")
+@boundary
+def train_comparator_cmd(
+    cache_dir: Annotated[Path, typer.Option("--cache-dir", help="Sample cache (`pfs data build-cache`).")],
+    manifest: Annotated[list[Path], typer.Option("--manifest", help="The cache's corpus manifest (repeatable).")],
+    run_dir: Annotated[Path, typer.Option("--run-dir", help="Run folder (outside the repository); resumes there.")],
+    weights: Annotated[str, typer.Option(help="The pose network (id or .pt path) the comparator is for.")] = "pfs-mv-default",
+    tuples: Annotated[int, typer.Option(help="Training tuples (training-split meshes).")] = 8000,
+    val_tuples: Annotated[int, typer.Option("--val-tuples", help="Validation tuples, for the epoch choice.")] = 600,
+    epochs: Annotated[int, typer.Option(help="Fine-tuning epochs.")] = 3,
+    first_block: Annotated[int, typer.Option("--first-block", help="Copies of the match trunk's blocks from this one on are trained.")] = 12,
+    seed: Annotated[int, typer.Option(help="Seed of the tuples and the fine-tuning.")] = 21,
+    workers: Annotated[int, typer.Option(help="Render worker processes for the tuples (spawn; 0 = in this process).")] = 2,
+    threads: Annotated[int, typer.Option(help="Torch threads for the fine-tuning.")] = 2,
+):
+    """Train the refinement's comparator for a network (docs/TRAINING.md) and write a weight set with it.
+
+    The result, RUN_DIR/weights/<name>.pt with its manifest and <name>.comparator.pt, is used with
+    `pfs predict --weights RUN_DIR/weights/<name>.pt`. Run it again with the same options to resume.
+    """
+    from .comparator_training import ComparatorConfig, train_comparator
+
+    cfg = ComparatorConfig(weights=weights, cache_dir=str(cache_dir), manifests=tuple(str(m) for m in manifest),
+                           run_dir=str(run_dir), tuples=tuples, val_tuples=val_tuples, epochs=epochs,
+                           first_block=first_block, seed=seed, workers=workers, threads=threads)
+    console = _console()
+    res = train_comparator(cfg, log=lambda msg: console.print(msg, highlight=False, soft_wrap=True))
+    v = res["validation_tuples"]
+    console.print(f"comparator {res['comparator']} (epoch {res['best_epoch']}): validation truth > 10 deg "
+                  f"{v['start']['gt>10']} -> {v['trained']['gt>10']}; weights {res['weights']}", highlight=False,
+                  soft_wrap=True)
+
+
 data_app = typer.Typer(no_args_is_help=True, help="Training data: corpus manifests, the sample cache, test sets.")
 app.add_typer(data_app, name="data")
 

@@ -292,6 +292,18 @@ def test_refinement_comparator_round_trip_and_refusals(tmp_path):
     cp = W.save_comparator(start, path, {"kind": "smoke"}, {"val_mean_top_angle": 1.0})
     assert cp == tmp_path / "m.comparator.pt"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.comparator.pt", "m.json", "m.pt"]
+    # `weights_tools inspect` shows it; `weights_tools fp16` takes it along
+    from weights_tools.cli import app
+
+    info = json.loads(CliRunner().invoke(app, ["inspect", str(path), "--json"]).stdout)["refine_comparator"]
+    assert info["present"] and info["sha256_matches_manifest"] and info["first_block"] == 13
+    half_dir = tmp_path / "half"
+    res = CliRunner().invoke(app, ["fp16", str(path), "--out", str(half_dir / "h.pt")])
+    assert res.exit_code == 0, res.output
+    half = W.load_weights(half_dir / "h.pt")
+    assert half.comparator is not None and half.manifest["refine_comparator"]["metrics"] == {"val_mean_top_angle": 1.0}
+    with torch.no_grad():
+        assert torch.allclose(half.comparator(half.model.match_encoder, images), want, atol=5e-3)
     loaded = W.load_weights(path)
     entry = loaded.manifest["refine_comparator"]
     assert loaded.manifest["sha256"] == net_sha and entry["sha256"] == W.file_sha256(cp)

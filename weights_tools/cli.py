@@ -52,7 +52,7 @@ def inspect(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Show a weight file's config, size, parameter count, provenance and metrics."""
-    from pfs_cli.weights import (WeightsError, count_parameters, file_sha256, read_manifest,
+    from pfs_cli.weights import (COMPARATOR_KEY, WeightsError, count_parameters, file_sha256, read_manifest,
                                  read_state_dict, resolve_weights)
 
     try:
@@ -76,6 +76,16 @@ def inspect(
         "metrics": manifest.get("metrics"),
         "created_utc": manifest.get("created_utc"),
     }
+    entry = manifest.get(COMPARATOR_KEY)
+    if isinstance(entry, dict):  # the refinement comparator beside the network (docs/WEIGHTS.md)
+        cpath = path.parent / str(entry.get("file", ""))
+        info[COMPARATOR_KEY] = {
+            "path": str(cpath),
+            "present": cpath.is_file(),
+            "sha256_matches_manifest": cpath.is_file() and file_sha256(cpath) == entry.get("sha256"),
+            **{k: entry.get(k) for k in ("size_bytes", "first_block", "n_parameters", "storage_dtype", "provenance",
+                                         "metrics", "created_utc")},
+        }
     if as_json:
         typer.echo(json.dumps(info, indent=2))
         return
@@ -115,7 +125,7 @@ def fp16_cmd(
     out: Annotated[Path, typer.Option("--out", help="Output weight file (.pt); the manifest goes beside it.")],
 ) -> None:
     """Re-save weights with float16 storage (half the size): same name, provenance and config."""
-    from pfs_cli.weights import WeightsError, load_weights, read_manifest, save_weights
+    from pfs_cli.weights import COMPARATOR_KEY, WeightsError, load_weights, read_manifest, save_comparator, save_weights
 
     try:
         src = load_weights(file, device="cpu", verify_hash=True)
@@ -123,6 +133,9 @@ def fp16_cmd(
             raise WeightsError(f"{out}: choose an output other than the input")
         prov = {**src.manifest.get("provenance", {}), "fp16_from_sha256": src.manifest["sha256"]}
         save_weights(src.model, out, src.manifest["name"], prov, src.manifest.get("metrics"), fp16=True)
+        if src.comparator is not None:  # the refinement comparator goes along (it is float16 already)
+            entry = src.manifest[COMPARATOR_KEY]
+            save_comparator(src.comparator, out, entry.get("provenance", {}), entry.get("metrics"))
         manifest = read_manifest(out)
     except (WeightsError, OSError) as e:
         _fail(e)

@@ -111,14 +111,22 @@ class SpatialMatchEncoder(nn.Module):
     def out_dim(self) -> int:
         return self.net.map_channels * self.grid * self.grid
 
-    def trunk_input(self, images: Tensor) -> Tensor:
-        """Images [N, 3, H, W] in [0, 1] -> the trunk's input: grey, resized to ``size_px``, normalised."""
+    def grey_input(self, images: Tensor) -> Tensor:
+        """Images [N, 3, H, W] in [0, 1] -> grey [N, 1, size_px, size_px] in [0, 1] (before normalising)."""
+        grey = (images * images.new_tensor([0.299, 0.587, 0.114]).view(3, 1, 1)).sum(-3, keepdim=True)
+        return F.interpolate(grey, size=(self.size_px, self.size_px), mode="bilinear", align_corners=False,
+                             antialias=True)
+
+    @staticmethod
+    def trunk_input_from_grey(grey: Tensor) -> Tensor:
+        """Grey [N, 1, S, S] in [0, 1] -> the trunk's normalised 3-channel input."""
         from .efficientnet import signed_norm
 
-        grey = (images * images.new_tensor([0.299, 0.587, 0.114]).view(3, 1, 1)).sum(-3, keepdim=True)
-        x = F.interpolate(grey, size=(self.size_px, self.size_px), mode="bilinear", align_corners=False,
-                          antialias=True)
-        return signed_norm(x).expand(-1, 3, -1, -1)
+        return signed_norm(grey).expand(-1, 3, -1, -1)
+
+    def trunk_input(self, images: Tensor) -> Tensor:
+        """Images [N, 3, H, W] in [0, 1] -> the trunk's input: grey, resized to ``size_px``, normalised."""
+        return self.trunk_input_from_grey(self.grey_input(images))
 
     def forward(self, images: Tensor) -> Tensor:
         fmap = self.net.forward_map(self.trunk_input(images))
