@@ -7,6 +7,7 @@ after the polish, the error after, and the network's log probability, so that cm
 rules that choose among the starts.
 
   cmp_choose.py TESTSET 'RECORDS*.jsonl' OUT.jsonl [--starts 4] [--shard k --nshards n]
+      [--weights W.pt --chosen]   (another weight set's comparator; only the default rule's choice polished)
 """
 import argparse
 import glob
@@ -19,6 +20,8 @@ import torch
 ap = argparse.ArgumentParser()
 ap.add_argument("testset"); ap.add_argument("records"); ap.add_argument("out")
 ap.add_argument("--starts", type=int, default=4)
+ap.add_argument("--weights", default="pfs-mv-default")
+ap.add_argument("--chosen", action="store_true", help="polish only the default rule's choice (3 starts, + 0.015 log p)")
 ap.add_argument("--shard", type=int, default=0); ap.add_argument("--nshards", type=int, default=1)
 a = ap.parse_args()
 torch.set_num_threads(1)
@@ -32,7 +35,7 @@ from pfs_cli.weights import load_weights  # noqa: E402
 tdir = Path(a.testset)
 ts = dict(np.load(tdir / "testset.npz")); net = dict(np.load(tdir / "net.npz"))
 entries = {e["id"]: e for e in json.loads((tdir / "testset_manifest.json").read_text())["entries"]}
-lw = load_weights("pfs-mv-default")
+lw = load_weights(a.weights)
 model = lw.model.eval()
 comparator = lw.comparator.eval()
 cfg = RefineConfig()
@@ -65,7 +68,10 @@ for r in recs:
 
     gt = viewpoint_to_rotation(Viewpoint(*map(float, ts["angles_deg"][i])))
     rows = []
-    for s in r["starts"][:a.starts]:
+    starts = r["starts"][:a.starts]
+    if a.chosen:
+        starts = [max(r["starts"][:3], key=lambda s: s["score"] + 0.015 * logp(i, s["vp"]))]
+    for s in starts:
         R0 = viewpoint_to_rotation(Viewpoint(*s["vp"]))
         c0 = float(score([R0])[0])
         Rp, cp = R._climb(R0, c0, score, cfg.polish_steps_deg, grid_first=False)
