@@ -224,10 +224,16 @@ def make_tuples(cfg: ComparatorConfig, log=print) -> list[tuple[str, Path]]:
             log(json.dumps(_chunk_task(cd, s, k, str(p))))
     elif todo:
         ctx = mp.get_context("spawn")  # never fork after a GL context exists
-        with cf.ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init, initargs=(1,)) as ex:
-            futs = [ex.submit(_chunk_task, cd, s, k, str(p)) for s, k, p in todo]
-            for f in cf.as_completed(futs):
-                log(json.dumps(f.result()))
+        try:
+            with cf.ProcessPoolExecutor(cfg.workers, mp_context=ctx, initializer=_worker_init,
+                                        initargs=(1,)) as ex:
+                futs = [ex.submit(_chunk_task, cd, s, k, str(p)) for s, k, p in todo]
+                for f in cf.as_completed(futs):
+                    log(json.dumps(f.result()))
+        except cf.process.BrokenProcessPool:
+            done = sum(p.is_file() for _, _, p in plan)
+            raise ComparatorTrainError(f"a render worker died ({done} of {len(plan)} chunks written); run the same "
+                                       "command again to go on from there") from None
     return [(s, p) for s, _, p in plan]
 
 
