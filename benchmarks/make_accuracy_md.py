@@ -125,8 +125,10 @@ def main(out_dir: str, earlier: str | None = None) -> None:
          "Produced by `bash benchmarks/run_accuracy.sh WEIGHTS BASELINE TESTSET LMO OUT` and",
          "`python benchmarks/make_accuracy_md.py OUT` (this file and `results/accuracy/` are written by",
          "the second). Weights: `%s` (sha256 `%s`), trained by `pfs train --config` with, in turn,"
-         " `benchmarks/train_configs/%s` (each starts from the one before);"
-         % (w["name"], str(w["sha256"])[:16], "`, `".join(STAGE_CONFIGS)),
+         " `benchmarks/train_configs/%s` (each starts from the one before)%s;"
+         % (w["name"], str(w["sha256"])[:16], "`, `".join(STAGE_CONFIGS),
+            f"; the refinement's comparator beside them (sha256 `{syn['mv']['refine_comparator_sha256'][:16]}`) "
+            "trained by `pfs train-comparator` (docs/TRAINING.md)" if syn["mv"].get("refine_comparator_sha256") else ""),
          "Baseline: `benchmarks/train_configs/baseline.json`%s; PC: `pc.json`%s (neither ships: they are the "
          "comparisons). Budgets and what was tried: [trials.md](trials.md)."
          % tuple(f" (sha256 `{str(syn[k]['weights'].get('sha256'))[:16]}`)" if k in syn else "" for k in ("baseline", "pc")),
