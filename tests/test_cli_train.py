@@ -1,17 +1,8 @@
 """The training commands end to end on a tiny procedural corpus: data -> cache -> train -> eval."""
 
 import json
-import subprocess
-import sys
 
-PFS = [sys.executable, "-m", "pfs_cli"]
-
-
-def pfs(*args, ok=True):
-    res = subprocess.run([*PFS, *map(str, args)], capture_output=True, text=True, timeout=600)
-    if ok:
-        assert res.returncode == 0, res.stderr[-2000:]
-    return res
+from cli_helpers import pfs
 
 
 def test_corpora_cache_train_and_synthetic_eval(tmp_path):

@@ -2,24 +2,14 @@
 `load_weights` and the refinement use; resuming; one-line refusals."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
+from cli_helpers import pfs
 
 from pfs_cli.comparator_training import (PERTURBATIONS_DEG, RENDERS_PER_TUPLE, ComparatorConfig, make_tuples,
                                          tuple_rotations)
 from pfs_cli.pose import geodesic_error_deg
-
-PFS = [sys.executable, "-m", "pfs_cli"]
-
-
-def pfs(*args, ok=True):
-    res = subprocess.run([*PFS, *map(str, args)], capture_output=True, text=True, timeout=600)
-    if ok:
-        assert res.returncode == 0, res.stderr[-2000:]
-    return res
 
 
 @pytest.fixture(scope="module")
