@@ -185,9 +185,11 @@ _MAKERS: dict = {}
 
 def _chunk_task(cfg_dict: dict, split: str, keys: list[int], path: str) -> dict:
     cfg = ComparatorConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in cfg_dict.items()})
-    maker = _MAKERS.get(split)
+    # one maker per process and setup (the fields the tuples depend on)
+    key = (split, cfg.weights, cfg.cache_dir, cfg.manifests, cfg.seed, cfg.lowres_prob, cfg.render_distance_radii)
+    maker = _MAKERS.get(key)
     if maker is None:
-        maker = _MAKERS[split] = _TupleMaker(cfg, split)
+        maker = _MAKERS[key] = _TupleMaker(cfg, split)
     t0 = time.time()
     arrays = maker.make(keys)
     write_atomic(path, lambda f: np.savez(f, **arrays), mode="wb")
