@@ -27,3 +27,18 @@ def write_atomic(path: str | os.PathLike, write, mode: str = "w") -> Path:
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     return write_atomic(path, lambda f: f.write(text))
+
+
+def torch_save_atomic(obj, path: str | os.PathLike) -> Path:
+    """``torch.save(obj)`` to ``path`` atomically (checkpoints)."""
+    import torch
+
+    return write_atomic(path, lambda f: torch.save(obj, f), mode="wb")
+
+
+def append_jsonl(path: str | os.PathLike, record: dict) -> None:
+    """Append one JSON line to a log file."""
+    import json
+
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(json.dumps(record) + "\n")

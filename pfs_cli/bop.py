@@ -34,7 +34,7 @@ import numpy as np
 
 from . import evaluate as ev
 from .errors import PfsError
-from .pose import project_to_so3
+from .pose import axis_angle_to_rotation, project_to_so3
 
 BOX_SOURCES = ("gt_visib", "gt_obj")  # or a path to a JSON file of boxes
 ROTATION_TOLERANCE = 0.05  # max |R R^T - I| accepted in cam_R_m2c before projection to SO(3)
@@ -154,12 +154,6 @@ def _obj_key(k: str, path: Path) -> int:
         raise BopError(f"{path}: object key {k!r} is not an integer obj_id") from None
 
 
-def _rotation_about_axis(axis: np.ndarray, angle_rad: float) -> np.ndarray:
-    k = axis / np.linalg.norm(axis)
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(angle_rad) * Kx + (1 - math.cos(angle_rad)) * (Kx @ Kx)
-
-
 def read_models_info(root: str | os.PathLike) -> dict[int, BopObject]:
     """``models/models_info.json`` -> {obj_id: BopObject}. Objects whose .ply is missing are left out."""
     root = Path(root)
@@ -197,7 +191,7 @@ def read_models_info(root: str | os.PathLike) -> dict[int, BopObject]:
                 raise BopError(f"{path}: {where}: symmetries_continuous[{j}].axis is zero")
             base = list(syms) or []
             for s in range(1, n_steps):
-                R_c = _rotation_about_axis(axis, 2 * math.pi * s / n_steps)
+                R_c = axis_angle_to_rotation(axis, 360.0 * s / n_steps)
                 t_c = offset - R_c @ offset  # rotation about the axis through `offset`
                 syms.append((R_c, t_c))
                 syms += [(R_c @ R_d, R_c @ t_d + t_c) for R_d, t_d in base]

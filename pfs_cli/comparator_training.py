@@ -39,8 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import write_atomic, write_text_atomic
+from .atomic import append_jsonl, torch_save_atomic, write_atomic, write_text_atomic
 from .errors import PfsError
+from .pose import axis_angle_to_rotation
 
 PERTURBATIONS_DEG = (1.25, 2.5, 5.0, 7.5, 10.0, 15.0, 20.0, 30.0)  # two random axes each
 RENDERS_PER_TUPLE = 1 + 2 * len(PERTURBATIONS_DEG) + 2  # the truth, the turns, the flip and the flip turned
@@ -100,22 +101,14 @@ class ComparatorConfig:
 # ---------------------------------------------------------------- tuples
 
 
-def axis_angle_rotation(axis: np.ndarray, angle_deg: float) -> np.ndarray:
-    """The rotation by ``angle_deg`` about ``axis`` (Rodrigues)."""
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    t = math.radians(angle_deg)
-    return np.eye(3) + math.sin(t) * K + (1 - math.cos(t)) * K @ K
-
-
 def tuple_rotations(R_true: np.ndarray, R_flip: np.ndarray, rng) -> tuple[list[np.ndarray], list[float]]:
     """The 19 rotations of a tuple (object to camera) and their angles from the truth (180 for the flips)."""
     rots, angs = [R_true], [0.0]
     for d in PERTURBATIONS_DEG:
         for _ in range(2):
-            rots.append(axis_angle_rotation(rng.normal(size=3), d) @ R_true)
+            rots.append(axis_angle_to_rotation(rng.normal(size=3), d) @ R_true)
             angs.append(d)
-    rots += [R_flip, axis_angle_rotation(rng.normal(size=3), FLIP_TURN_DEG) @ R_flip]
+    rots += [R_flip, axis_angle_to_rotation(rng.normal(size=3), FLIP_TURN_DEG) @ R_flip]
     angs += [180.0, 180.0]
     return rots, angs
 
@@ -293,17 +286,6 @@ def _eval_scores(comparator, encoder, maps, batch: int = 100):
         return torch.cat([_scores(comparator, encoder, maps[i:i + batch]) for i in range(0, len(maps), batch)])
 
 
-def _atomic_torch_save(obj, path: Path):
-    import torch
-
-    write_atomic(path, lambda f: torch.save(obj, f), mode="wb")
-
-
-def _append_log(path: Path, rec: dict):
-    with open(path, "a", encoding="utf-8") as f:
-        f.write(json.dumps(rec) + "\n")
-
-
 def fine_tune(cfg: ComparatorConfig, train_files, val_files, log=print):
     """Fine-tune the copies (resumable from ``checkpoint.pt``). Returns (comparator with the best epoch's
     copies, its summary)."""
@@ -364,13 +346,13 @@ def fine_tune(cfg: ComparatorConfig, train_files, val_files, log=print):
         m = ranking_metrics(_eval_scores(comp, enc, Mv), Av)
         rec = {"epoch": ep, "loss": round(total / n, 5), "seconds": round(time.time() - t1, 1), "val": m}
         history.append(rec)
-        _append_log(run / "log.jsonl", rec)
+        append_jsonl(run / "log.jsonl", rec)
         log(f"epoch {ep}: loss {rec['loss']:.4f}, validation truth > 10 deg {m['gt>10']}, "
             f"mean top angle {m['mean_top_angle']} deg ({rec['seconds']:.0f} s)")
         if best is None or m["mean_top_angle"] < best["mean_top_angle"]:
             best = {"epoch": ep, "mean_top_angle": m["mean_top_angle"],
                     "top": {kk: v.detach().clone() for kk, v in comp.top.state_dict().items()}}
-        _atomic_torch_save({"epoch": ep, "top": comp.top.state_dict(), "opt": opt.state_dict(),
+        torch_save_atomic({"epoch": ep, "top": comp.top.state_dict(), "opt": opt.state_dict(),
                             "log_scale": log_scale.detach(), "rng": torch.get_rng_state(), "best": best,
                             "history": history}, ckpt_path)
     comp.top.load_state_dict(best["top"])

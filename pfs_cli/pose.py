@@ -198,3 +198,11 @@ def bin_to_angle(angle: str, bin_index, offset=0.0, bin_size_deg: float = BIN_SI
     rel = (np.asarray(bin_index, dtype=np.float64) + 0.5 + np.asarray(offset, dtype=np.float64) / 2.0) * bin_size_deg
     rel = rel % span if periodic else np.clip(rel, 0.0, span)
     return rel + low
+
+
+def axis_angle_to_rotation(axis, angle_deg: float) -> np.ndarray:
+    """The rotation by ``angle_deg`` about ``axis`` (any length but zero; Rodrigues' formula)."""
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    t = math.radians(angle_deg)
+    return np.eye(3) + math.sin(t) * K + (1 - math.cos(t)) * (K @ K)

@@ -71,7 +71,7 @@ class Predictor:
         self.model, self.config, self.device = lw.model.to(memory_format=torch.channels_last), lw.config, device
         # the refinement's fine-tuned comparator, if the weights name one
         self.comparator = None if lw.comparator is None else lw.comparator.to(memory_format=torch.channels_last)
-        self.comparator_sha256 = None if lw.comparator is None else lw.manifest["refine_comparator"]["sha256"]
+        self.comparator_sha256 = lw.comparator_sha256
         prov = lw.manifest.get("provenance", {}) or {}
         self.weights_id = {**lw.id.as_dict(), "kind": str(prov.get("kind", "unknown"))}
         self.trained = self.weights_id["kind"] not in ("random init", "smoke")

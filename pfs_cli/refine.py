@@ -216,6 +216,9 @@ class Refiner:
                 return (self.features(self.render_crops(mesh, rotations, distance), comparator) @ q).numpy()
             return score
 
+        def prior(vp):
+            return float(log_prior(vp)) if log_prior is not None and self.cfg.prior_weight > 0 else 0.0
+
         score = scorer(q, search_with_comparator)
         starts = self.starts(start, alternatives)
         start_R = [viewpoint_to_rotation(v) for _, v in starts]
@@ -223,8 +226,7 @@ class Refiner:
         best = None
         for (kind, _), R, s in zip(starts, start_R, start_scores):
             cur_R, cur_s = self._climb(R, float(s), score, self.cfg.steps_deg, grid_first=True)
-            vp = rotation_to_viewpoint(cur_R)
-            lp = float(log_prior(vp)) if log_prior is not None and self.cfg.prior_weight > 0 else 0.0
+            lp = prior(rotation_to_viewpoint(cur_R))
             total = cur_s + self.cfg.prior_weight * lp
             if best is None or total > best[0]:
                 best = (total, cur_R, cur_s, kind, lp)
@@ -234,8 +236,7 @@ class Refiner:
             pscore = scorer(self.features(query[None].float(), True)[0], True)
             s_R, network_score = (float(x) for x in pscore([R, start_R[0]]))  # both on the comparator's scale
             R, s = self._climb(R, s_R, pscore, self.cfg.polish_steps_deg, grid_first=False)
-            vp = rotation_to_viewpoint(R)
-            lp = float(log_prior(vp)) if log_prior is not None and self.cfg.prior_weight > 0 else 0.0
+            lp = prior(rotation_to_viewpoint(R))
         used = "match features + comparator polish" if polish else "comparator" if search_with_comparator \
             else "match features"
         return RefineResult(rotation_to_viewpoint(R), s, kind, network_score, renders, lp, used)

@@ -255,8 +255,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         "tta_transforms": [list(t) for t in transforms],
         "refine": refiner is not None,
         # the refinement's polish comparator (its sha256), or None: the match features alone
-        "refine_comparator_sha256": (lw.manifest["refine_comparator"]["sha256"]
-                                     if refiner is not None and comparator is not None else None),
+        "refine_comparator_sha256": lw.comparator_sha256 if refiner is not None and comparator is not None else None,
         "model_config": mc.to_dict(),
         "testset": {"dir": str(tdir), **{k: info[k] for k in ("seed", "n_samples", "n_meshes", "created")},
                     # sets built before the field existed used the default (a light import: no GL)

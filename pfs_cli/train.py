@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from pfs_cli.atomic import append_jsonl, torch_save_atomic
 from pfs_cli.errors import PfsError
 
 
@@ -355,23 +356,6 @@ def _dist_env():
     return world, rank, local
 
 
-def _atomic_torch_save(obj, path: Path):
-    import torch
-
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def _append_log(path: Path, rec: dict):
-    with open(path, "a") as f:
-        f.write(json.dumps(rec) + "\n")
-
-
 def train(config: TrainConfig, resume: bool = False) -> dict:
     """Run (or with ``resume`` continue) a training run; returns a summary dict.
 
@@ -415,12 +399,12 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
         n = init_imagenet(model)
         if rank == 0:
             run.mkdir(parents=True, exist_ok=True)
-            _append_log(run / "log.jsonl", {"step": 0, "imagenet_init": n})
+            append_jsonl(run / "log.jsonl", {"step": 0, "imagenet_init": n})
     if cfg.init_from and not resume:
         init_report = init_model_from(model, cfg.init_from, cfg.init_image_encoder_from_views)
         if rank == 0:
             run.mkdir(parents=True, exist_ok=True)
-            _append_log(run / "log.jsonl", {"step": 0, "init": init_report})
+            append_jsonl(run / "log.jsonl", {"step": 0, "init": init_report})
     if cfg.channels_last:
         model = model.to(memory_format=torch.channels_last)
     frozen = [n for n, prm in model.named_parameters() if any(n.startswith(f) for f in cfg.freeze)]
@@ -483,7 +467,7 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
 
     def save_ckpt():
         if rank == 0:
-            _atomic_torch_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
+            torch_save_atomic({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
                                 "config": json.dumps(cfg.to_dict())}, ckpt_path)
 
     def validate():
@@ -491,7 +475,7 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
         if val_batches:
             r = evaluate_batches(model, val_batches, device, cfg.bf16)
             val = {k: v for k, v in r.items() if k != "errors"}
-            _append_log(log_path, {"step": step, "val": val, "time": time.time() - t_start})
+            append_jsonl(log_path, {"step": step, "val": val, "time": time.time() - t_start})
             set_train_mode()
 
     set_train_mode()
@@ -546,7 +530,7 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
                        "time": time.time() - t_start}
                 if aux_losses:
                     rec["aux_match_loss"] = float(np.mean(aux_losses[-cfg.log_every:]))
-                _append_log(log_path, rec)
+                append_jsonl(log_path, rec)
                 live.update(step, rec, val)
             if cfg.val_every and step % cfg.val_every == 0 and step < cfg.steps and rank == 0:
                 validate()

@@ -72,6 +72,11 @@ class LoadedWeights:
     comparator: MatchComparator | None = None
 
     @property
+    def comparator_sha256(self) -> str | None:
+        """The comparator file's sha256 from the manifest, or None without a comparator."""
+        return None if self.comparator is None else self.manifest[COMPARATOR_KEY]["sha256"]
+
+    @property
     def id(self) -> WeightsId:
         return WeightsId(str(self.manifest["name"]), str(self.manifest["sha256"]))
 
