@@ -7,7 +7,9 @@ Every number is the median of ``--repeats`` runs of a fresh process (wall clock,
 machine, whatever else runs on it: the load average is recorded). Weights are random
 init at the CPU-default and the paper's sizes: speed does not depend on the values.
 ``--shipped`` times the shipped default weights instead (or ``--weights FILE``), with and
-without test-time augmentation, and writes benchmarks/results/speed-shipped.json.
+without test-time augmentation, and writes benchmarks/results/speed-shipped.json (or ``--out``).
+The cold one-photo predict is timed with the default refinement and with ``--no-refine``; the
+folder runs, the throughput mode, with ``--no-refine``.
 """
 
 from __future__ import annotations
@@ -97,22 +99,24 @@ def forward_gflops(config) -> float:
 def time_predictor(args, n, tmp, w, tta, config, photo, horse, mesh, folder, one) -> dict:
     """Cold predict, embed-shape of the 100k-face mesh and warm folder rates of one weights file."""
     r = {"gflops_per_image": round(forward_gflops(config), 3)}
-    r["cold_predict_with_overlay"] = median_of(
-        PFS + ["predict", str(photo), str(horse), "--weights", str(w), tta, "--overlay-dir", str(tmp / "ov"),
-               "--out", str(tmp / "p.json")], n)
+    cold = PFS + ["predict", str(photo), str(horse), "--weights", str(w), tta, "--overlay-dir", str(tmp / "ov"),
+                  "--out", str(tmp / "p.json")]
+    # the default predict refines (render-and-compare); the folder runs below are the throughput mode, --no-refine
+    r["cold_predict_with_overlay"] = median_of(cold, n)
+    r["cold_predict_with_overlay_no_refine"] = median_of(cold + ["--no-refine"], n)
     es = ["embed-shape", str(mesh), "--out", str(tmp / "e.npz"), "--weights", str(w), tta]
     r["embed_shape_100k"] = median_of(PFS + es, n)
     r["embed_shape_100k_inprocess"] = median_inprocess(es, n)
     emb = tmp / "horse.npz"
     timed(PFS + ["embed-shape", str(horse), "--out", str(emb), "--weights", str(w), tta])
     for prec in ("--fp32", "--bf16"):
-        base = PFS + ["predict", "--weights", str(w), prec, tta]
+        base = PFS + ["predict", "--weights", str(w), prec, tta, "--no-refine"]
         t_one = median_of(base + [str(one), str(emb), "--out", str(tmp / "o.jsonl")], n)
         t_all = median_of(base + [str(folder), str(emb), "--out", str(tmp / "a.jsonl")], max(1, n // 2))
         warm = (t_all["median_s"] - t_one["median_s"]) / (args.images - 1)
         r[f"folder{prec}"] = {"one_image_s": t_one, f"{args.images}_images_s": t_all, "warm_images_per_s": round(1 / warm, 1)}
     r["peak_rss_mb_predict_folder"] = peak_rss_mb(PFS + ["predict", str(folder), str(emb), "--weights", str(w), tta,
-                                                         "--out", str(tmp / "m.jsonl")])
+                                                         "--no-refine", "--out", str(tmp / "m.jsonl")])
     return r
 
 
@@ -122,6 +126,7 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=200)
     ap.add_argument("--shipped", action="store_true", help="time the shipped default weights, TTA on and off")
     ap.add_argument("--weights", default=None, help="with --shipped: time this weights file instead of the default")
+    ap.add_argument("--out", default=None, help="the result file (default: benchmarks/results/speed[-shipped].json)")
     args = ap.parse_args()
     n = args.repeats
     from pfs_cli.model import ModelConfig
@@ -163,7 +168,7 @@ def main() -> None:
         out["load_average_at_end"] = os.getloadavg()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    dest = ROOT / "benchmarks" / "results" / ("speed-shipped.json" if args.shipped else "speed.json")
+    dest = Path(args.out) if args.out else ROOT / "benchmarks" / "results" / ("speed-shipped.json" if args.shipped else "speed.json")
     dest.parent.mkdir(parents=True, exist_ok=True)
     dest.write_text(json.dumps(out, indent=2) + "\n")
     print(json.dumps(out, indent=2))
