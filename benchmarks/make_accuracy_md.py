@@ -173,12 +173,13 @@ def main(out_dir: str, earlier: str | None = None) -> None:
                  f"{f(syn['mv-far-no-refine']['overall']['median_err_deg'])} deg." if "mv-far-no-refine" in syn else ".")]
         readme_rows.append(f"| Ours (MV), the same seen from far (weak perspective) | {f(fr['overall']['acc_pi6'])} | "
                            f"{f(fr['overall']['median_err_deg'])} |")
-    if reused or lmo_reused:
+    if reused:
         L += ["", "Taken from the earlier run (`--earlier`), unchanged files of rows that do not refine (the "
               "Baseline and PC have no match encoder; the others run with `--no-refine`), so the refinement "
-              "of this run does not change them: " + ", ".join(f"`{n}`" for n in reused) + "."
-              + (" Also the lmo-dev " + ", ".join(f"`{k}`" for k in lmo_reused) + " row, refined with the "
-                 "earlier run's refinement (it was not re-run)." if lmo_reused else "")]
+              "of this run does not change them: " + ", ".join(f"`{n}`" for n in reused) + "."]
+    if lmo_reused:
+        L += ["", "Taken from the earlier run (`--earlier`): the lmo-dev " + ", ".join(f"`{k}`" for k in lmo_reused)
+              + " row, refined with the earlier run's refinement (it was not re-run)."]
     L += ["",
           "Targets of issue 6 for the default model: Ours (MV) >= 80% / <= 12 deg on novel objects, "
           "+10 points over the Baseline and over the random shape.", ""]
