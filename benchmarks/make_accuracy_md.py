@@ -51,10 +51,39 @@ def by_elevation_table(syn_mv: dict, lmo_report: Path) -> list[str]:
     return table_lines({"novel": syn_mv, "lmo-dev": json.loads(lmo_report.read_text())})
 
 
+def _weights_pair(report: dict) -> tuple:
+    """(network sha256, refinement comparator sha256) of an eval report or a predict record."""
+    w = report.get("weights") or {}
+    cmp = report.get("refine_comparator_sha256")
+    if cmp is None and isinstance(report.get("refinement"), dict):
+        cmp = report["refinement"].get("comparator_sha256")
+    return w.get("sha256"), cmp
+
+
+def _reuse_refined(src: Path, earlier: Path) -> list[str]:
+    """Refined rows OUT_DIR lacks (a run of lmo-dev alone), from the earlier run when that run used the same
+    network and comparator as OUT_DIR's lmo-dev.json (checked by sha256); returns the names taken."""
+    lmo = src / "lmo-dev.json"
+    if not lmo.exists():
+        return []
+    want = _weights_pair(json.loads(lmo.read_text()))
+    taken = []
+    for name in ["synthetic-mv.json", "synthetic-mv-far.json"] + [f"horse_{i:02d}.json" for i in range(4)]:
+        e = earlier / name
+        if (src / name).exists() or not e.exists():
+            continue
+        got = _weights_pair(json.loads(e.read_text()))
+        if got[0] != want[0] or (name.startswith("synthetic") and got[1] != want[1]):
+            raise SystemExit(f"{e}: other weights than {lmo} ({got} vs {want}); re-run it instead of reusing it")
+        shutil.copy(e, src / name)
+        taken.append(name)
+    return taken
+
+
 def main(out_dir: str, earlier: str | None = None) -> None:
     src = Path(out_dir)
     RES.mkdir(parents=True, exist_ok=True)
-    reused = []  # files taken from the earlier run
+    reused, reused_refined = [], []  # files taken from the earlier run
     if earlier:
         # rows that do not refine (Baseline, PC, the model with --no-refine): what a run of the refined rows
         # only (ONLY=refined of run_accuracy.sh) leaves to the earlier run
@@ -65,6 +94,7 @@ def main(out_dir: str, earlier: str | None = None) -> None:
             if not (src / name).exists() and (Path(earlier) / name).exists():
                 shutil.copy(Path(earlier) / name, src / name)
                 reused.append(name)
+        reused_refined = _reuse_refined(src, Path(earlier))
     for name in ("synthetic-mv.json", "synthetic-mv-random-shape.json", "synthetic-mv-bf16.json",
                  "synthetic-baseline.json", "lmo-dev.json", "lmo-time.txt", "synthetic-mv-no-tta.json",
                  "synthetic-mv-no-refine.json", "lmo-dev-no-refine.json", "lmo-time-no-refine.txt"):
@@ -177,6 +207,9 @@ def main(out_dir: str, earlier: str | None = None) -> None:
         L += ["", "Taken from the earlier run (`--earlier`), unchanged files of rows that do not refine (the "
               "Baseline and PC have no match encoder; the others run with `--no-refine`), so the refinement "
               "of this run does not change them: " + ", ".join(f"`{n}`" for n in reused) + "."]
+    if reused_refined:
+        L += ["", "Taken from the earlier run (`--earlier`), refined rows of the same network and comparator "
+              "(sha256 checked; only lmo-dev was re-run): " + ", ".join(f"`{n}`" for n in reused_refined) + "."]
     if lmo_reused:
         L += ["", "Taken from the earlier run (`--earlier`): the lmo-dev " + ", ".join(f"`{k}`" for k in lmo_reused)
               + " row, refined with the earlier run's refinement (it was not re-run)."]
