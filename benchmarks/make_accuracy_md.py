@@ -52,12 +52,9 @@ def by_elevation_table(syn_mv: dict, lmo_report: Path) -> list[str]:
 
 
 def _weights_pair(report: dict) -> tuple:
-    """(network sha256, refinement comparator sha256) of an eval report or a predict record."""
-    w = report.get("weights") or {}
-    cmp = report.get("refine_comparator_sha256")
-    if cmp is None and isinstance(report.get("refinement"), dict):
-        cmp = report["refinement"].get("comparator_sha256")
-    return w.get("sha256"), cmp
+    """(network sha256, refinement comparator sha256) of an eval report; a predict record has no comparator
+    field, so its second item is None."""
+    return (report.get("weights") or {}).get("sha256"), report.get("refine_comparator_sha256")
 
 
 def _reuse_refined(src: Path, earlier: Path) -> list[str]:
