@@ -21,6 +21,7 @@ ap = argparse.ArgumentParser()
 ap.add_argument("testset"); ap.add_argument("records"); ap.add_argument("out")
 ap.add_argument("--starts", type=int, default=4)
 ap.add_argument("--weights", default="pfs-mv-default")
+ap.add_argument("--net", default="", help="the network outputs (exp.py net); default TESTSET/net.npz")
 ap.add_argument("--chosen", action="store_true", help="polish only the default rule's choice (3 starts, + 0.015 log p)")
 ap.add_argument("--shard", type=int, default=0); ap.add_argument("--nshards", type=int, default=1)
 a = ap.parse_args()
@@ -33,7 +34,7 @@ from pfs_cli.render import Renderer  # noqa: E402
 from pfs_cli.weights import load_weights  # noqa: E402
 
 tdir = Path(a.testset)
-ts = dict(np.load(tdir / "testset.npz")); net = dict(np.load(tdir / "net.npz"))
+ts = dict(np.load(tdir / "testset.npz")); net = dict(np.load(a.net or tdir / "net.npz"))
 entries = {e["id"]: e for e in json.loads((tdir / "testset_manifest.json").read_text())["entries"]}
 lw = load_weights(a.weights)
 model = lw.model.eval()

@@ -14,6 +14,8 @@ ap.add_argument("--mirror", action="store_true"); ap.add_argument("--alts", type
 ap.add_argument("--el-mirror", action="store_true")
 # session 11: score with a trained comparator head (cmp_train.py) on the match trunk's features
 ap.add_argument("--head", default="")
+# session 14: another network (its manifest must name a comparator only for cmp_choose.py) and its net.npz
+ap.add_argument("--weights", default="pfs-mv-default"); ap.add_argument("--net", default="")
 ap.add_argument("--distance", type=float, default=3.5); ap.add_argument("--render-px", type=int, default=128)
 a = ap.parse_args()
 torch.set_num_threads(1)
@@ -29,7 +31,7 @@ if a.stage == "net":
         d = orig(out, mc, top_k=8); cap.append(d)
         probs.append({k: torch.softmax(out[f"{k}_logits"].float(), 1).numpy() for k in ("azimuth", "elevation", "inplane")}); return d
     pm.decode_viewpoints = dec
-    rep = evaluate_synthetic("pfs-mv-default", tdir, tta=True, refine=False)
+    rep = evaluate_synthetic(a.weights, tdir, tta=True, refine=False)
     np.savez(a.out, angles=np.concatenate([d.angles_deg for d in cap]), topk=np.concatenate([d.topk_angles_deg for d in cap]),
              topk_scores=np.concatenate([d.topk_scores for d in cap]), conf=np.concatenate([d.confidence for d in cap]),
              **{f"p_{k}": np.concatenate([p[k] for p in probs]) for k in ("azimuth", "elevation", "inplane")})
@@ -39,9 +41,9 @@ from pfs_cli.weights import load_weights
 from pfs_cli.refine import Refiner, RefineConfig, move, flipped, _GRID_MOVES, _AXIS_MOVES
 from pfs_cli.render import Renderer
 from pfs_cli.mesh import load_mesh
-ts = dict(np.load(tdir / "testset.npz")); net = dict(np.load(a.out.replace(".jsonl", "") if False else str(tdir / "net.npz")))
+ts = dict(np.load(tdir / "testset.npz")); net = dict(np.load(a.net or str(tdir / "net.npz")))
 entries = {e["id"]: e for e in json.loads((tdir / "testset_manifest.json").read_text())["entries"]}
-model = load_weights("pfs-mv-default").model.eval()
+model = load_weights(a.weights).model.eval()
 R = Refiner(model, Renderer(), RefineConfig(render_px=a.render_px))
 if a.head:
     import importlib.util
