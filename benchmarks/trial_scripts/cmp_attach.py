@@ -13,7 +13,8 @@ import torch
 from pfs_cli.weights import COMPARATOR_KEY, load_weights, read_state_dict, resolve_weights, save_comparator
 
 target = sys.argv[1]
-source = load_weights(sys.argv[2] if len(sys.argv) > 2 else "pfs-mv-default")
+source_name = sys.argv[2] if len(sys.argv) > 2 else "pfs-mv-default"
+source = load_weights(source_name)
 new = read_state_dict(target)
 old = source.model.state_dict()
 prefix = "match_encoder.net."
@@ -22,7 +23,7 @@ shared = [k for k in old if k.startswith(prefix) and (k.startswith(prefix + "_co
 diff = [k for k in shared if not torch.equal(new[k].float(), old[k].float())]
 assert shared and not diff, f"{len(diff)} of the comparator's {len(shared)} shared tensors differ: {diff[:3]}"
 entry = source.manifest[COMPARATOR_KEY]
-prov = dict(entry["provenance"], attached_from={"weights": str(resolve_weights(sys.argv[2] if len(sys.argv) > 2 else None)),
+prov = dict(entry["provenance"], attached_from={"weights": str(resolve_weights(source_name)),
                                                  "sha256": source.manifest["sha256"],
                                                  "shared_tensors_equal": len(shared)})
 print(save_comparator(source.comparator, target, prov, entry.get("metrics")))
