@@ -1,4 +1,4 @@
-"""Session 15: the analysis of cmp_dist.py's records on both validation sets (paths as run)."""
+"""Session 15: the analysis of cmp_polish_var.py --distances 2.5,3.5,5 records on both validation sets (paths as run)."""
 import json, numpy as np, sys
 tag = sys.argv[1] if len(sys.argv) > 1 else "cd"
 sets = {k: [json.loads(l) for l in open(f"/work/cache/pfs/s15/{tag}_{k}.jsonl")] for k in ("w", "w2")}

@@ -1,4 +1,4 @@
-"""Session 15: the analysis of cmp_pvar.py's records on both validation sets (paths as run)."""
+"""Session 15: the analysis of cmp_polish_var.py --variants records on both validation sets (paths as run)."""
 import json, numpy as np
 sets = {k: [json.loads(l) for l in open(f"/work/cache/pfs/s15/pv_{k}.jsonl")] for k in ("w", "w2")}
 vs = [s["variant"] for s in sets["w"][0]["starts"]]
