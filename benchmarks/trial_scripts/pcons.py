@@ -54,7 +54,7 @@ def shape_feats(it):
 
 
 recs = sorted((json.loads(line) for f in glob.glob(pat) for line in open(f)), key=lambda r: r["i"])
-out, mesh_id, it_prev = open(out_path, "w"), None, None
+out, mesh_id = open(out_path, "w"), None
 for r in recs:
     i = r["i"]
     it = int(ts["item"][i]); mid = str(ts["ids"][it])

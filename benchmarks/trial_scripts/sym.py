@@ -6,7 +6,7 @@ best start's result (as the search renders them) and the mean absolute differenc
 
   sym.py > OUT.txt
 """
-import json, glob, numpy as np, torch, sys
+import json, glob, numpy as np, torch
 from pathlib import Path
 torch.set_num_threads(1)
 from pfs_cli.mesh import load_mesh
@@ -14,11 +14,11 @@ from pfs_cli.pose import Viewpoint, angle_to_bin, viewpoint_to_rotation, geodesi
 from pfs_cli.refine import RefineConfig, Refiner
 from pfs_cli.render import Renderer
 from pfs_cli.weights import load_weights
+lw = load_weights("pfs-mv-default"); R = Refiner(lw.model.eval(), Renderer(), RefineConfig(), comparator=lw.comparator.eval())
 for tset, pat in (("valset-w", "val_a2_s*"), ("valset-w2", "val2_a2_s*")):
     tdir = Path("/work/cache/pfs") / tset
     ts = dict(np.load(tdir / "testset.npz")); net = dict(np.load(tdir / "net.npz"))
     entries = {e["id"]: e for e in json.loads((tdir / "testset_manifest.json").read_text())["entries"]}
-    lw = load_weights("pfs-mv-default"); R = Refiner(lw.model.eval(), Renderer(), RefineConfig(), comparator=lw.comparator.eval())
     def logp(i, vp):
         return float(sum(np.log(net[f"p_{k}"][i][int(angle_to_bin(k, v)[0])] + 1e-6) for k, v in zip(("azimuth", "elevation", "inplane"), vp)))
     recs = sorted((json.loads(l) for f in glob.glob(f"/work/cache/pfs/s9/{pat}.jsonl") for l in open(f)), key=lambda r: r["i"])
