@@ -57,6 +57,11 @@ class RefineConfig:
     # features and then climbs the comparator's score from the chosen result at ``polish_steps_deg``.
     comparator_use: str = "polish"
     polish_steps_deg: tuple[float, ...] = (5.0, 2.5, 1.25)
+    # The polish climbs the comparator's score + polish_prior_weight * the network's smooth log belief
+    # (DecodedViewpoints.log_belief: its bin probabilities interpolated between bin centres), which keeps
+    # the climb from drifting into the comparator's noise (session 17, benchmarks/trials.md). 0 = the
+    # comparator's score alone.
+    polish_prior_weight: float = 0.1
     # Camera distance in bounding-sphere radii when it cannot be told from intrinsics and the box
     # (the middle of the training caches' 2.2-5).
     distance_radii: float = 3.5
@@ -68,8 +73,8 @@ class RefineConfig:
             raise ValueError("moves_per_step >= 1, render_px >= 32 and distance_radii > 1 are needed")
         if self.comparator_use not in ("search", "polish"):
             raise ValueError(f"comparator_use must be 'search' or 'polish', got {self.comparator_use!r}")
-        if self.alternative_starts < 0 or self.prior_weight < 0:
-            raise ValueError("alternative_starts and prior_weight must be >= 0")
+        if self.alternative_starts < 0 or self.prior_weight < 0 or self.polish_prior_weight < 0:
+            raise ValueError("alternative_starts, prior_weight and polish_prior_weight must be >= 0")
 
 
 @dataclass
@@ -193,15 +198,16 @@ class Refiner:
         """Refine sample ``j`` of a decoded batch (:class:`pfs_cli.model.decode.DecodedViewpoints`, decoded
         with ``top_k >= ALTERNATIVES_CONSIDERED``): its viewpoint, its alternatives and its bin beliefs."""
         return self.refine(mesh, query, dec.viewpoint(j), distance, alternatives=dec.alternatives(j),
-                           log_prior=lambda v: dec.log_prior(j, v))
+                           log_prior=lambda v: dec.log_prior(j, v), log_belief=lambda v: dec.log_belief(j, v))
 
     def refine(self, mesh, query, start: Viewpoint, distance: float | None = None, alternatives=(),
-               log_prior=None) -> RefineResult:
+               log_prior=None, log_belief=None) -> RefineResult:
         """Refine ``start`` for one query crop ``query`` [3, S, S] (float in [0, 1], the network's input).
 
         ``alternatives``: the network's next-best viewpoints, best first (more starts); ``log_prior``:
         a function viewpoint -> the network's log probability of it, weighed by ``prior_weight`` in
-        choosing among the starts' results."""
+        choosing among the starts' results; ``log_belief``: its smooth counterpart, weighed by
+        ``polish_prior_weight`` in the comparator's polish."""
         distance = float(distance or self.cfg.distance_radii)
         polish = self.comparator is not None and self.cfg.comparator_use == "polish"
         # the search's scorer: the comparator, unless it only polishes
@@ -232,10 +238,21 @@ class Refiner:
                 best = (total, cur_R, cur_s, kind, lp)
         _, R, s, kind, lp = best
         network_score = float(start_scores[0])
-        if polish:  # climb the comparator's score from the chosen result
-            pscore = scorer(self.features(query[None].float(), True)[0], True)
-            s_R, network_score = (float(x) for x in pscore([R, start_R[0]]))  # both on the comparator's scale
-            R, s = self._climb(R, s_R, pscore, self.cfg.polish_steps_deg, grid_first=False)
+        if polish:  # climb the comparator's score (+ the network's smooth belief) from the chosen result
+            cscore = scorer(self.features(query[None].float(), True)[0], True)
+            w = self.cfg.polish_prior_weight if log_belief is not None else 0.0
+
+            def belief(rotations):
+                return np.array([float(log_belief(rotation_to_viewpoint(x))) for x in rotations]) if w > 0 \
+                    else np.zeros(len(rotations))
+
+            def pscore(rotations):
+                return cscore(rotations) + w * belief(rotations)
+
+            s_R, network_score = (float(x) for x in cscore([R, start_R[0]]))  # both on the comparator's scale
+            R, total = self._climb(R, s_R + w * float(belief([R])[0]), pscore, self.cfg.polish_steps_deg,
+                                   grid_first=False)
+            s = total - w * float(belief([R])[0])  # the comparator's score of the result
             lp = prior(rotation_to_viewpoint(R))
         used = "match features + comparator polish" if polish else "comparator" if search_with_comparator \
             else "match features"

@@ -240,6 +240,32 @@ def test_decode_top_k_alternatives():
             assert dec.log_prior(i, vp) == pytest.approx(np.log(dec.topk_scores[i, k]), rel=1e-6)
 
 
+def test_the_smooth_belief_interpolates_the_bin_probabilities():
+    """DecodedViewpoints.log_belief: log_prior at the bin centres, the log of the linear mix of the two
+    neighbouring bins' probabilities between them, circular in azimuth and in-plane, held at the elevation ends."""
+    torch.manual_seed(1)
+    out = {f"{a}_{k}": torch.randn(3, N_BINS[a]) * 2 for a in ANGLE_NAMES for k in ("logits", "offsets")}
+    dec = decode_viewpoints(out, top_k=4)
+    p = [torch.softmax(out[f"{a}_logits"], 1).numpy() for a in ANGLE_NAMES]
+    i = 2
+    centre = Viewpoint(7.5 + 15 * 4, -90 + 7.5 + 15 * 6, -180 + 7.5 + 15 * 10)  # centres of bins 4, 6, 10
+    assert dec.log_belief(i, centre) == pytest.approx(dec.log_prior(i, centre), rel=1e-6)
+    # half-way between azimuth bins 4 and 5, a quarter of the way from elevation bin 6 to 7
+    vp = Viewpoint(centre.azimuth_deg + 7.5, centre.elevation_deg + 3.75, centre.inplane_deg)
+    want = np.log(0.5 * p[0][i, 4] + 0.5 * p[0][i, 5]) + np.log(0.75 * p[1][i, 6] + 0.25 * p[1][i, 7]) + np.log(p[2][i, 10])
+    assert dec.log_belief(i, vp) == pytest.approx(want, rel=1e-6)
+    # azimuth 0 lies half-way between the last bin and the first; in-plane likewise at -180
+    edge = Viewpoint(0.0, centre.elevation_deg, -180.0)
+    want = np.log(0.5 * p[0][i, 23] + 0.5 * p[0][i, 0]) + np.log(p[1][i, 6]) + np.log(0.5 * p[2][i, 23] + 0.5 * p[2][i, 0])
+    assert dec.log_belief(i, edge) == pytest.approx(want, rel=1e-6)
+    # elevation beyond the first bin's centre keeps that bin's probability
+    low = Viewpoint(centre.azimuth_deg, -89.0, centre.inplane_deg)
+    assert dec.log_belief(i, low) == pytest.approx(np.log(p[0][i, 4]) + np.log(p[1][i, 0]) + np.log(p[2][i, 10]), rel=1e-6)
+    # continuous: a step of 0.01 deg moves it by little
+    a, b = dec.log_belief(i, vp), dec.log_belief(i, Viewpoint(vp.azimuth_deg + 0.01, vp.elevation_deg, vp.inplane_deg))
+    assert abs(a - b) < 0.01
+
+
 def test_decode_accepts_bf16_outputs():
     out = {f"{a}_{k}": torch.randn(2, N_BINS[a]).bfloat16() for a in ANGLE_NAMES for k in ("logits", "offsets")}
     assert decode_viewpoints(out).angles_deg.dtype == np.float64

@@ -171,6 +171,42 @@ def test_a_comparator_scores_the_search_or_polishes_its_result(shipped, horse_pa
     assert r.score == pytest.approx(at(r.viewpoint), abs=1e-4) and r.score >= at(plain.viewpoint) - 1e-6
 
 
+def test_the_polish_weighs_the_network_belief(shipped, horse_path, one_torch_thread):
+    """polish_prior_weight adds w x log_belief to the comparator's score in the polish: a belief centred
+    elsewhere pulls the result towards it, w = 0 ignores it, and the result's score stays the comparator's."""
+    from dataclasses import replace
+
+    from pfs_cli.mesh import load_mesh
+    from pfs_cli.refine import Refiner
+
+    img, gt = _photo(0)
+    truth = Viewpoint.from_dict(gt["viewpoint"])
+    crop = shipped.crops([img], [gt["bbox"]])[0].float()
+    mesh, d = load_mesh(horse_path), distance_from_box(gt["bbox"], Intrinsics(**gt["intrinsics"]), 3.5)
+    base = shipped.refiner
+    assert base.comparator is not None and base.cfg.comparator_use == "polish" and base.cfg.polish_prior_weight > 0
+    start = Viewpoint(truth.azimuth_deg + 8.0, truth.elevation_deg - 4.0, truth.inplane_deg)
+    R_target = viewpoint_to_rotation(Viewpoint(truth.azimuth_deg - 12.0, truth.elevation_deg + 8.0, truth.inplane_deg))
+
+    def belief(v):
+        return -(geodesic_error_deg(viewpoint_to_rotation(v), R_target) / 5.0) ** 2
+
+    def with_weight(w):
+        return Refiner(base.model, base.renderer, replace(base.cfg, flip_start=False, polish_prior_weight=w),
+                       comparator=base.comparator)
+
+    def off_target(r):
+        return geodesic_error_deg(viewpoint_to_rotation(r.viewpoint), R_target)
+
+    plain = with_weight(0.05).refine(mesh, crop, start, d)  # no belief given: the comparator alone
+    assert with_weight(0.0).refine(mesh, crop, start, d, log_belief=belief).viewpoint == plain.viewpoint
+    pulled = with_weight(0.1).refine(mesh, crop, start, d, log_belief=belief)
+    assert off_target(pulled) < off_target(plain) - 5.0
+    q = base.features(crop[None], True)[0]
+    at = float(base.features(base.render_crops(mesh, [viewpoint_to_rotation(pulled.viewpoint)], d), True)[0] @ q)
+    assert pulled.score == pytest.approx(at, abs=1e-4)
+
+
 def test_an_alternative_start_and_the_prior_choose_the_result(shipped, horse_path, one_torch_thread):
     from pfs_cli.mesh import load_mesh
 

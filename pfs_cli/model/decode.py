@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from pfs_cli.pose import ANGLE_NAMES, BIN_SIZE_DEG, Viewpoint, angle_to_bin, bin_to_angle, wrap_deg
+from pfs_cli.pose import ANGLE_NAMES, ANGLE_RANGES, BIN_SIZE_DEG, Viewpoint, angle_to_bin, bin_to_angle, wrap_deg
 
 
 # -- conventions of the original checkpoints ---------------------------------------------------
@@ -102,6 +102,28 @@ class DecodedViewpoints:
         bin_size = 360.0 / self.bin_probs[0].shape[1]  # the azimuth bins span 360 deg
         return float(sum(math.log(max(float(p[i, int(angle_to_bin(name, v, bin_size)[0])]), 1e-6))
                          for name, p, v in zip(ANGLE_NAMES, self.bin_probs, (vp.azimuth_deg, vp.elevation_deg, vp.inplane_deg))))
+
+    def log_belief(self, i: int, vp: Viewpoint) -> float:
+        """A smooth :meth:`log_prior`: per angle, the bin probabilities of sample ``i`` interpolated linearly
+        between bin centres (circularly for azimuth and in-plane, held at the ends for elevation), their
+        logs summed over the three angles. Equal to :meth:`log_prior` at the bin centres."""
+        if not self.bin_probs:
+            return 0.0
+        total = 0.0
+        for name, p, v in zip(ANGLE_NAMES, self.bin_probs, (vp.azimuth_deg, vp.elevation_deg, vp.inplane_deg)):
+            row = p[i]
+            nb = row.shape[0]
+            low, span, periodic = ANGLE_RANGES[name]
+            rel = (float(v) - low) % span if periodic else min(max(float(v) - low, 0.0), span)
+            pos = rel / (span / nb) - 0.5  # in bin units, 0 = the centre of bin 0
+            b0 = math.floor(pos)
+            t = pos - b0
+            if periodic:
+                lo, hi = b0 % nb, (b0 + 1) % nb
+            else:
+                lo, hi = min(max(b0, 0), nb - 1), min(max(b0 + 1, 0), nb - 1)
+            total += math.log(max((1.0 - t) * float(row[lo]) + t * float(row[hi]), 1e-6))
+        return total
 
     def record(self, i: int) -> dict:
         """JSON-ready result of sample ``i``: viewpoint, per-angle confidence, alternatives."""
