@@ -12,9 +12,9 @@ setup: gl $(VENV)/.installed
 gl:
 	@bash .ci/install-gl.sh
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml constraints.txt
 	python3 -m venv $(VENV)
-	$(PY) -m pip install -q -e ".[dev,train]"
+	$(PY) -m pip install -q -c constraints.txt -e ".[dev,train]"
 	@touch $@
 
 demo: setup
