@@ -11,6 +11,7 @@ and units (see :mod:`pfs_cli.mesh`). Records: :func:`pose_record`, docs/OUTPUT.m
 from __future__ import annotations
 
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -153,15 +154,50 @@ class Predictor:
                              int(round(s / step)), f) for s, f in transforms]
         return torch.from_numpy(np.stack(sets)).permute(0, 1, 4, 2, 3).float().div_(255.0).contiguous()
 
-    def check_embedding(self, emb: ShapeEmbedding, source: str = "embedding") -> None:
+    def check_embedding(self, emb: ShapeEmbedding, source: str | None = None) -> None:
+        """Refuse an embedding these weights cannot use: one EmbeddingError naming ``source`` (default: the
+        file it was loaded from). The file's own fields are checked by ``load_embedding``; here what needs
+        the weights: their sha256, encoder, feature length and view layout. When this predictor runs more
+        test-time passes than the embedding holds rows for (one made with --no-tta, used with --tta),
+        :meth:`predict` runs only the rows it holds: say so once, on stderr."""
+        source = source or (str(emb.path) if emb.path is not None else "embedding")
+        cfg = self.config
+        fix = "re-run `pfs embed-shape` with these weights"
         if emb.weights_sha256 != self.weights_id["sha256"]:
             raise EmbeddingError(
                 f"{source}: made with weights {emb.meta['weights'].get('name')} ({emb.weights_sha256[:12]}...), "
-                f"not the loaded {self.weights_id['name']} ({self.weights_id['sha256'][:12]}...); "
-                "re-run `pfs embed-shape` with these weights"
+                f"not the loaded {self.weights_id['name']} ({self.weights_id['sha256'][:12]}...); {fix}"
             )
-        if emb.meta.get("encoder") != self.config.encoder:
-            raise EmbeddingError(f"{source}: encoder {emb.meta.get('encoder')} does not match the weights' {self.config.encoder}")
+        if emb.meta.get("encoder") != cfg.encoder:
+            raise EmbeddingError(f"{source}: encoder {emb.meta.get('encoder')} does not match the weights' {cfg.encoder}; {fix}")
+        if cfg.encoder == "none":
+            if emb.feature is not None:
+                raise EmbeddingError(f"{source}: holds a shape feature, which the shape-less weights do not use; {fix}")
+        elif emb.feature is None or int(emb.feature.shape[-1]) != cfg.shape_feature_dim:
+            have = "no shape feature" if emb.feature is None else f"{int(emb.feature.shape[-1])} values per feature row"
+            raise EmbeddingError(f"{source}: holds {have}, the weights expect {cfg.shape_feature_dim}; {fix}")
+        if cfg.encoder == "mv":
+            v = emb.meta.get("views") or {}
+            layout = ([float(a) for a in v.get("azimuths_deg", [])], [float(e) for e in v.get("elevations_deg", [])],
+                      v.get("size_px"), v.get("style"))
+            if layout != ([float(a) for a in cfg.view_azimuths_deg], [float(e) for e in cfg.view_elevations_deg],
+                          cfg.view_size_px, cfg.view_style):
+                raise EmbeddingError(f"{source}: its views (azimuths, elevations, size, style) are not the weights' "
+                                     f"view layout; {fix}")
+        # the rows predict uses: those of this predictor's passes that the embedding holds (row 0 at least)
+        held = [(float(s), bool(f)) for s, f in emb.meta.get("tta", [[0.0, False]])]
+        used = sum(t in set(self.transforms) for t in held) or 1
+        if emb.feature is not None and self.tta_passes > used and ("tta", self.tta_passes) not in emb.warned:
+            from .model.decode import TTA_PASS_COUNTS, tta_transforms
+
+            emb.warned.add(("tta", self.tta_passes))
+            instead = (f"--tta-passes {used}" if used > 1 and used in TTA_PASS_COUNTS
+                       and set(tta_transforms(used)) <= set(held) else "--no-tta")
+            made = "made with --no-tta" if len(held) == 1 else f"made with {len(held)} test-time passes"
+            print(f"warning: {source}: {made}: it holds {used} of the {self.tta_passes} test-time passes asked for, "
+                  f"so predict runs only {used}; re-run `pfs embed-shape` with --tta"
+                  f"{'' if self.tta_passes == 8 else f' --tta-passes {self.tta_passes}'}, or pass {instead}",
+                  file=sys.stderr)
 
     def mesh_for(self, emb: ShapeEmbedding):
         """The Mesh behind an embedding: kept in memory, or reloaded from its recorded path if unchanged."""

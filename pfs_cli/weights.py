@@ -116,24 +116,67 @@ def load_tensor_file(path: str | os.PathLike, map_location: str | torch.device =
             warnings.simplefilter("ignore")  # e.g. "Detected pickle protocol 4"
             return torch.load(p, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:
-        raise WeightsError(
-            f"{p}: holds Python objects that pfs refuses to unpickle ({_unpickling_reason(str(e))}); "
-            "only tensor state dicts are accepted: re-export it as a state dict of tensors"
-        ) from None
-    except Exception:  # zip/format errors, truncated files, text files...
-        raise WeightsError(
-            f"{p}: not a torch weights file (torch.load cannot read it); pass a .pt file written by pfs "
-            "or convert an original checkpoint with 'python -m weights_tools convert-original'"
-        ) from None
+        raise WeightsError(_refusal(p, str(e))) from None
+    except Exception:  # zip/format errors, truncated files, text files, protocol-2 pickles...
+        if _file_kind(p) == "pickle":
+            raise WeightsError(_PLAIN_PICKLE.format(p=p, what="")) from None
+        raise WeightsError(f"{p}: not a torch weights file (torch.load cannot read it); {_PASS_PFS_FILE}") from None
+
+
+_PASS_PFS_FILE = ("pass a .pt file written by pfs or convert an original checkpoint with "
+                  "'python -m weights_tools convert-original'")
+_PLAIN_PICKLE = ("{p}: a plain Python pickle (pickle.dump){what}, not a torch.save state dict; pfs never "
+                 "unpickles objects: re-export it with torch.save(model.state_dict(), path)")
+# the first pickle of torch.save's legacy (pre-zip) format: its magic number, protocol 2
+_LEGACY_TORCH_MAGIC = b"\x80\x02\x8a\x0al\xfc\x9cF\xf9 j\xa8P\x19."
+
+
+def _refusal(p: Path, message: str) -> str:
+    """One line for a file torch's weights-only unpickler refused, saying what the file is.
+
+    torch's message alone does not tell: random bytes and a plain ``pickle.dump`` file (harmless or
+    with a malicious ``__reduce__``) are all "Unsupported operand" to it. So the file's own bytes are
+    looked at (:func:`_file_kind`, which decodes opcodes and never unpickles)."""
+    reason, kind = _unpickling_reason(message), _file_kind(p)
+    if kind == "other":
+        return (f"{p}: not a torch weights file (not the zip archive torch.save writes, nor its older "
+                f"format: random or corrupt bytes); {_PASS_PFS_FILE}")
+    if kind == "pickle":
+        return _PLAIN_PICKLE.format(p=p, what=f" of an {reason}" if reason.startswith("object") else "")
+    return (f"{p}: holds Python objects that pfs refuses to unpickle ({reason}); "
+            "only tensor state dicts are accepted: re-export it as a state dict of tensors")
+
+
+def _file_kind(path: Path, max_ops: int = 1_000_000) -> str:
+    """``'torch'`` (a torch.save zip archive or legacy file), ``'pickle'`` (one complete pickle stream
+    ending at the end of the file) or ``'other'``, from the bytes alone.
+
+    :func:`pickletools.genops` only decodes the opcodes and their arguments: it imports, calls and
+    builds nothing, so a malicious pickle is safe to look at."""
+    import pickletools
+
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(_LEGACY_TORCH_MAGIC))
+            if head.startswith(b"PK\x03\x04") or head == _LEGACY_TORCH_MAGIC:
+                return "torch"
+            f.seek(0)
+            size = os.fstat(f.fileno()).st_size
+            for n, (op, _arg, _pos) in enumerate(pickletools.genops(f)):
+                if op.name == "STOP":
+                    return "pickle" if f.tell() == size else "other"
+                if n >= max_ops:  # that many valid opcodes are no accident
+                    return "pickle"
+    except Exception:  # an unknown opcode, a truncated argument, an unreadable file
+        return "other"
+    return "other"
 
 
 def _unpickling_reason(message: str) -> str:
     """The useful part of torch's long weights-only refusal."""
-    m = re.search(r"Unsupported global: GLOBAL (\S+)", message)
+    m = re.search(r"(?:Unsupported global: GLOBAL|unsupported GLOBAL) (\S+)", message)
     if m:
         return f"object of type {m.group(1)}"
-    if "Unsupported operand" in message:
-        return "a plain pickle, not a torch.save file"
     return "objects outside the weights-only allow list"
 
 

@@ -35,7 +35,16 @@ def test_eval_bop_prints_the_documented_summary_and_writes_the_report(tmp_path, 
     assert s["n_instances"] == sum(bop.n_visible.values())
     for per in s["per_object"].values():
         assert {"acc_pi6", "median_err_deg", "add_01d"} <= set(per)
-    assert set(s["baselines"]) >= {"baseline", "random_shape"} or len(s["baselines"]) == 2
+    # --baseline-weights and --random-shape add exactly these two (the dataset has 2 models: none skipped),
+    # scored on the same instances, each with its own predictor's weights
+    from pfs_cli.weights import file_sha256
+
+    assert set(s["baselines"]) == {"baseline", "random_shape"} and s["notes"] == []
+    assert s["weights"]["sha256"] == file_sha256(weights[0])
+    assert s["baselines"]["baseline"]["weights"]["sha256"] == file_sha256(weights[1])
+    assert s["baselines"]["random_shape"]["weights"] == s["weights"]
+    for base in s["baselines"].values():
+        assert base["n_instances"] == s["n_instances"] and {"acc_pi6", "median_err_deg", "add_01d", "per_object"} <= set(base)
     for f in ("report.json", "report.md", "accuracy_curve.png", "per_object.png", "contact_sheet.png"):
         assert (tmp_path / "rep" / f).is_file()
 

@@ -173,22 +173,41 @@ BAD = {
     "wrong box": (["--bbox", "700,10,50,50"], "outside"),
     "box not numbers": (["--bbox", "1,2,3"], "expected 4 numbers"),
     "missing image": (None, "no such file"),
-    "default weights not shipped": (["--weights", "pfs-mv-default"], "pfs-mv-default"),
+    "unknown weights name": (["--weights", "pfs-no-such-weights"], "pfs-no-such-weights: not a weights file nor a shipped"),
 }
 
 
 @pytest.mark.parametrize("case", list(BAD))
 def test_bad_predict_input_is_one_line(tmp_path, weights, horse_path, case):
     extra, fragment = BAD[case]
-    from pfs_cli.weights import list_shipped_weights
-
-    if case == "default weights not shipped" and list_shipped_weights():
-        pytest.skip("default weights are shipped")
     image = tmp_path / "none.jpg" if extra is None else PHOTOS / "horse_00.jpg"
-    args = ["predict", str(image), str(horse_path)] + (extra or []) + ([] if case.startswith("default") else ["--weights", str(weights["a"])])
+    args = ["predict", str(image), str(horse_path)] + (extra or [])
+    if "--weights" not in args:
+        args += ["--weights", str(weights["a"])]
     res = subprocess.run([sys.executable, "-m", "pfs_cli", *args], capture_output=True, text=True)
     lines = [ln for ln in res.stderr.splitlines() if not ln.startswith("warning:")]
     assert res.returncode == 1 and len(lines) == 1 and fragment in lines[0] and "Traceback" not in res.stderr, res.stderr
+
+
+def test_the_shipped_default_weights_predict_without_weights_option(horse_path):
+    """No --weights: the shipped, trained pfs-mv-default (pfs_cli/assets/weights) is used, named in the record
+    by its manifest's sha256, with no "not meaningful" warning, and finds horse_00's pose within 30 deg."""
+    from pfs_cli.pose import Viewpoint, viewpoint_to_rotation
+    from pfs_cli.weights import DEFAULT_WEIGHTS_NAME, list_shipped_weights, read_manifest, resolve_weights
+
+    assert DEFAULT_WEIGHTS_NAME == "pfs-mv-default" and DEFAULT_WEIGHTS_NAME in list_shipped_weights()
+    manifest = read_manifest(resolve_weights(None))
+    gt = json.loads((PHOTOS / "horse_00.json").read_text())
+    res = subprocess.run([sys.executable, "-m", "pfs_cli", "predict", str(PHOTOS / "horse_00.jpg"), str(horse_path),
+                          "--bbox", ",".join(map(str, gt["bbox"])), "--no-refine", "--no-tta", "--no-overlay", "--json"],
+                         capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0 and res.stderr == "", res.stderr
+    rec = json.loads(res.stdout)
+    jsonschema.validate(rec, SCHEMA)
+    assert rec["weights"] == {"name": DEFAULT_WEIGHTS_NAME, "sha256": manifest["sha256"], "kind": "trained"}
+    R, R_gt = (viewpoint_to_rotation(Viewpoint.from_dict(v)) for v in (rec["viewpoint"], gt["viewpoint"]))
+    err = np.degrees(np.arccos(np.clip((np.trace(R.T @ R_gt) - 1) / 2, -1, 1)))
+    assert err < 30, err
 
 
 def test_wrong_weights_files_are_refused_with_one_line(tmp_path, weights, horse_path):

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
+import pickle
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from typer.testing import CliRunner
@@ -162,6 +165,57 @@ def test_pickle_with_objects_refused(tmp_path):
     with pytest.raises(W.WeightsError) as e:
         W.read_state_dict(tmp_path / "orig.pt")
     assert "convert-original" in one_line_error(e)
+
+
+class MakesADirectory:
+    """Unpickling it would run os.mkdir(path): it must never happen."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (os.mkdir, (self.path,))
+
+
+def test_random_bytes_and_plain_pickles_are_named_for_what_they_are(tiny_weights, tmp_path):
+    """torch's weights-only loader says "Unsupported operand" alike for random bytes and for a pickle.dump
+    file: the one line says which it is (random bytes are not called a pickle), with a manifest that matches
+    the file (so the hash check passes and the loader is reached); nothing is ever unpickled."""
+    path, _ = tiny_weights
+    manifest = json.loads(W.manifest_path(path).read_text())
+
+    def with_manifest(name, data):
+        p = tmp_path / name
+        p.write_bytes(data)
+        W.manifest_path(p).write_text(json.dumps({**manifest, "weights_file": p.name, "sha256": W.file_sha256(p),
+                                                  "size_bytes": len(data)}))
+        return p
+
+    rand = with_manifest("random.pt", np.random.default_rng(0).bytes(4096))
+    with pytest.raises(W.WeightsError) as e:
+        W.load_weights(rand)
+    msg = one_line_error(e)
+    assert msg.startswith(f"{rand}: not a torch weights file") and "zip archive" in msg
+    assert "pickle" not in msg.lower() and "weights_only" not in msg
+    r = CliRunner().invoke(app, ["verify", str(rand)])
+    assert r.exit_code == 1 and r.stderr.count("\n") == 1 and "not a torch weights file" in r.stderr
+    marker = tmp_path / "unpickled"
+    for name, data in (("plain.pt", pickle.dumps({"conv.weight": [0.0, 1.0]})),
+                       ("plain2.pt", pickle.dumps({"conv.weight": [0.0, 1.0]}, protocol=2)),
+                       ("evil.pt", pickle.dumps(MakesADirectory(marker)))):
+        p = with_manifest(name, data)
+        with pytest.raises(W.WeightsError) as e:
+            W.load_weights(p)
+        msg = one_line_error(e)
+        assert msg.startswith(f"{p}: a plain Python pickle") and "torch.save" in msg and "weights_only" not in msg
+    # protocol 2: torch's loader stops at the global it would import, and the line names it
+    p = with_manifest("evil2.pt", pickle.dumps(MakesADirectory(marker), protocol=2))
+    with pytest.raises(W.WeightsError) as e:
+        W.load_weights(p)
+    msg = one_line_error(e)
+    assert msg.startswith(f"{p}: a plain Python pickle (pickle.dump) of an object of type ") and "mkdir" in msg
+    assert "weights_only" not in msg
+    assert not marker.exists()
 
 
 def test_registry_without_shipped_weights(tmp_path, monkeypatch):
