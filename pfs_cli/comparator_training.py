@@ -247,6 +247,24 @@ def ranking_metrics(scores, angles) -> dict:
     return {k: (None if math.isnan(v) else round(v, 4)) for k, v in out.items()}
 
 
+CHECKPOINT_KEYS = ("epoch", "top", "opt", "log_scale", "rng", "best", "history")
+
+
+def read_checkpoint(path: Path) -> dict:
+    """A comparator run's ``checkpoint.pt``: tensors, numbers, strings and containers only.
+
+    Loaded with ``weights_only=True`` (:func:`pfs_cli.weights.load_tensor_file`): a file holding
+    any other Python object is refused with one line naming it, and nothing in it runs.
+    """
+    from .weights import load_tensor_file
+
+    ck = load_tensor_file(path)
+    if not isinstance(ck, dict) or not set(CHECKPOINT_KEYS) <= set(ck):
+        raise ComparatorTrainError(f"{path}: not a comparator training checkpoint (expected "
+                                      f"{', '.join(CHECKPOINT_KEYS)}); use a new --run-dir")
+    return ck
+
+
 def _frozen_maps(comparator, encoder, files, batch: int = 64):
     """The frozen part's maps [N, 20, C, h, w] (fp16) of each tuple's query (index 0) and renders, and the
     renders' angles [N, 19]."""
@@ -254,7 +272,7 @@ def _frozen_maps(comparator, encoder, files, batch: int = 64):
 
     M, A = [], []
     for f in files:
-        with np.load(f) as d:
+        with np.load(f, allow_pickle=False) as d:
             imgs = np.concatenate([d["qimg"][:, None], d["rimg"]], 1)
             ang = d["ang"]
         n = len(imgs)
@@ -317,7 +335,7 @@ def fine_tune(cfg: ComparatorConfig, train_files, val_files, log=print):
     ckpt_path = run / "checkpoint.pt"
     first_epoch, best, history = 0, None, []
     if ckpt_path.is_file():
-        ck = torch.load(ckpt_path, weights_only=False)
+        ck = read_checkpoint(ckpt_path)
         comp.top.load_state_dict(ck["top"])
         opt.load_state_dict(ck["opt"])
         with torch.no_grad():

@@ -106,7 +106,7 @@ def _load_testset(testset_dir: Path):
     p = testset_dir / "testset.npz"
     if not p.exists():
         raise SyntheticTestsetError(f"{testset_dir}: no testset.npz; build it first (`pfs eval synthetic --build`)")
-    z = np.load(p)
+    z = np.load(p, allow_pickle=False)
     return {k: z[k] for k in z.files}
 
 
@@ -184,7 +184,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         key = (it, shift_deg, flip)
         if key not in features:
             path = tdir / "cache" / "samples" / f"{ts['ids'][it]}.npz"
-            with np.load(path) as z:
+            with np.load(path, allow_pickle=False) as z:
                 if mc.encoder == "mv":
                     v = select_views(z["views"], cc.view_az_step_deg, cc.view_elevations_deg, mc.view_azimuths_deg,
                                      mc.view_elevations_deg, int(round(shift_deg / cc.view_az_step_deg)), flip)

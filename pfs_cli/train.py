@@ -144,10 +144,19 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
+        """A config from a dict, each value checked against its field's type (one line per wrong value)."""
+        if not isinstance(d, dict):
+            raise TrainError(f"a training config is a JSON object / TOML table of options, not a {type(d).__name__}; "
+                             "see docs/TRAINING.md")
         known = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - set(known))
         if unknown:
             raise TrainError(f"unknown training option(s): {', '.join(unknown)}; see docs/TRAINING.md")
+        for k, v in d.items():
+            _check_option_type(k, known[k].type, v)
+        for k in ("steps", "batch_size", "group_size", "log_every"):
+            if k in d and d[k] < 1:
+                raise TrainError(f"training option {k}: must be at least 1, got {d[k]!r}")
         return cls(**d)
 
     @classmethod
@@ -167,7 +176,8 @@ class TrainConfig:
                 raise TrainError(f"{p}: no such config file") from None
             except (OSError, ValueError) as e:
                 raise TrainError(f"{p}: not a readable JSON/TOML config ({str(e)[:120]})") from None
-            d = d.get("train", d)  # allow a [train] table
+            if isinstance(d, dict):
+                d = d.get("train", d)  # allow a [train] table
         cfg = cls.from_dict(d)
         return cfg.with_overrides(overrides or {})
 
@@ -217,6 +227,25 @@ class TrainConfig:
 
     def lr_at(self, step: int) -> float:
         return self.lr * (self.lr_drop_factor if step >= self.lr_drop_fraction * self.steps else 1.0)
+
+
+_OPTION_TYPES = {"str": (str,), "int": (int,), "float": (int, float), "bool": (bool,), "list": (list,),
+                 "dict": (dict,)}
+
+
+def _check_option_type(name: str, annotation: str, value) -> None:
+    """Refuse a config value of the wrong JSON type (``"steps": "many"``) with one line naming the option."""
+    base = str(annotation).split("[", 1)[0].strip()
+    allowed = _OPTION_TYPES.get(base)
+    if allowed is None:
+        return
+    ok = isinstance(value, allowed) and not (base in ("int", "float") and isinstance(value, bool))
+    if base == "float" and ok and not math.isfinite(value):
+        ok = False
+    if not ok:
+        want = {"str": "a string", "int": "an integer", "float": "a number", "bool": "true or false",
+                "list": "a list", "dict": "an object"}[base]
+        raise TrainError(f"training option {name}: expected {want}, got {value!r}; see docs/TRAINING.md")
 
 
 # --- data -----------------------------------------------------------------------------------------
@@ -427,7 +456,12 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
     if resume:
         if not ckpt_path.exists():
             raise TrainError(f"{ckpt_path}: no checkpoint to resume from; start without --resume")
-        ck = torch.load(ckpt_path, map_location=device, weights_only=True)
+        from pfs_cli.weights import load_tensor_file
+
+        ck = load_tensor_file(ckpt_path, map_location=device)  # refuses Python objects, one line naming the file
+        if not isinstance(ck, dict) or not {"config", "model", "optimizer", "step"} <= set(ck):
+            raise TrainError(f"{ckpt_path}: not a pfs training checkpoint (expected config, model, optimizer, step); "
+                             "use a new run folder")
         saved = json.loads(ck["config"])
         for k in ("encoder", "fusion", "resnet_width", "image_size_px", "model_overrides", "batch_size", "seed"):
             if saved.get(k) != getattr(cfg, k):
@@ -609,10 +643,12 @@ def init_model_from(model, path: str, image_encoder_from_views: bool = False) ->
     p = Path(path)
     if not p.is_file():
         raise TrainError(f"init_from {path}: no such file (a run's checkpoint.pt or a weights .pt)")
+    from pfs_cli.weights import WeightsError, load_tensor_file
+
     try:
-        obj = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any unreadable file is one message
-        raise TrainError(f"init_from {path}: not a torch checkpoint ({type(e).__name__})") from None
+        obj = load_tensor_file(p)  # refuses Python objects (never unpickled)
+    except WeightsError as e:
+        raise TrainError(f"init_from: {e}") from None
     src = obj.get("model", obj) if isinstance(obj, dict) else None
     if not isinstance(src, dict) or not all(isinstance(v, torch.Tensor) for v in src.values()):
         raise TrainError(f"init_from {path}: holds no state dict of tensors")

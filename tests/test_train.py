@@ -45,13 +45,16 @@ def _cfg(tiny_cache, run, **kw) -> TrainConfig:
 
 
 def test_smoke_training_lowers_the_loss_and_exports(tiny_cache, tmp_path):
-    # a fixed small training set (one batch seen again and again): the loss must fall clearly
-    cfg = _cfg(tiny_cache, tmp_path / "run", steps=40, export=True, augment={"azimuth_shift_deg": 0, "flip_prob": 0,
-                                                                             "inplane_rot_deg": 0})
+    # A fixed small training set (16 samples seen again and again, no augmentation), fp32 and a high lr: the
+    # network overfits it. Measured on an AVX2-only AMD EPYC: 9.5 -> 3.6 (0.38x) in 60 steps; 0.6x leaves a
+    # margin that float differences between CPUs cannot cross, and that no broken gradient clears
+    # (40 bf16 steps at lr 1e-3 gave 0.76-0.80x there, which an 0.8x threshold could not tell from noise).
+    cfg = _cfg(tiny_cache, tmp_path / "run", steps=60, lr=3e-3, bf16=False, export=True,
+               augment={"azimuth_shift_deg": 0, "flip_prob": 0, "inplane_rot_deg": 0})
     cfg.realism_schedule = [[0.0, 0.0]]
     s = train(cfg)
     first, last = np.mean(s["losses"][:4]), np.mean(s["losses"][-4:])
-    assert last < 0.8 * first, (first, last)
+    assert last < 0.6 * first, (first, last)
     run = Path(cfg.run_dir)
     assert (run / "config.json").exists() and (run / "checkpoint.pt").exists() and (run / "metrics.json").exists()
     log = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
@@ -59,7 +62,7 @@ def test_smoke_training_lowers_the_loss_and_exports(tiny_cache, tmp_path):
     from pfs_cli.weights import load_weights
 
     lw = load_weights(s["weights"].replace(".json", ".pt"))
-    assert lw.manifest["provenance"]["steps"] == 40 and lw.config.encoder == "mv"
+    assert lw.manifest["provenance"]["steps"] == 60 and lw.config.encoder == "mv"
 
 
 @pytest.mark.parametrize("encoder", ["pc", "none"])
@@ -410,3 +413,31 @@ def test_extra_caches_add_other_queries_of_the_same_meshes(tiny_cache, tmp_path)
                 splits=("train",), limit=1)
     with pytest.raises(TrainError, match="view_size_px"):
         make_datasets(_cfg(tiny_cache, tmp_path / "r3", extra_cache_dirs=[str(other)]), mc)
+
+
+class _Evil:
+    """Unpickling this creates ``marker``: proof that a loader ran code from a file."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+@pytest.mark.parametrize("site", ["resume", "init_from"])
+def test_checkpoints_with_python_objects_are_refused(tiny_cache, tmp_path, site):
+    from pfs_cli.errors import PfsError
+
+    marker = tmp_path / "pwned"
+    run = tmp_path / "run"
+    run.mkdir()
+    evil = run / "checkpoint.pt"
+    torch.save({"config": "{}", "model": {"w": _Evil(marker)}, "optimizer": {}, "step": 1}, evil)
+    with pytest.raises(PfsError) as e:
+        if site == "resume":
+            train(_cfg(tiny_cache, run, bf16=False), resume=True)
+        else:
+            train(_cfg(tiny_cache, tmp_path / "other", bf16=False, init_from=str(evil)))
+    assert str(evil) in str(e.value) and "weights_only" not in str(e.value)
+    assert not marker.exists()

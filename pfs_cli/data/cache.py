@@ -566,7 +566,7 @@ def build_cache(manifests, cache_dir: str | os.PathLike, config: CacheConfig | N
 
 
 def read_sample_meta(path: str | os.PathLike) -> dict:
-    with np.load(path) as z:
+    with np.load(path, allow_pickle=False) as z:
         return json.loads(str(z["meta"]))
 
 
@@ -611,7 +611,7 @@ def rerender_view_grid(cache_dir: str | os.PathLike, manifests, view_elevations_
     renderer, done, t0 = _renderer(), 0, time.perf_counter()
     try:
         for path in sorted((cache_dir / "samples").glob("*.npz")):
-            with np.load(path) as z:
+            with np.load(path, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
             if [float(e) for e in arrays["view_elevations_deg"]] == target:
                 continue  # done by an earlier, interrupted run

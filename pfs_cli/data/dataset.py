@@ -176,7 +176,7 @@ class _NpzLRU:
     def file(self, path: str):
         z = self.files.pop(path, None)
         if z is None:
-            z = np.load(path)
+            z = np.load(path, allow_pickle=False)
             while len(self.files) >= self.max_files:
                 self.files.popitem(last=False)[1].close()
         self.files[path] = z
@@ -421,5 +421,5 @@ class SampleDataset:
 
 
 def sample_meta(path: str) -> dict:
-    with np.load(path) as z:
+    with np.load(path, allow_pickle=False) as z:
         return json.loads(str(z["meta"]))
