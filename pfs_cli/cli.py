@@ -132,6 +132,9 @@ def render_views_cmd(
         raise PfsError(f"--style {style!r}: use grey or color")
     if any(abs(e) > 90 for e in els):
         raise PfsError(f"--elevations {elevations}: elevations must be in [-90, 90] deg")
+    from .atomic import check_output_dir
+
+    check_output_dir(out, "--out")  # before the work
     t0 = time.perf_counter()
     mesh = load_mesh(mesh_path, up=up)
     out.mkdir(parents=True, exist_ok=True)
@@ -210,6 +213,8 @@ def overlay_cmd(
     intrinsics: Annotated[Optional[str], typer.Option(help="Camera fx,fy,cx,cy in pixels (else the record's, else assumed).")] = None,
     side_by_side: Annotated[bool, typer.Option("--side-by-side", help="Write photo | overlay | mesh alone.")] = False,
     up: Annotated[Optional[str], typer.Option("--up", help="Mesh up axis (default: the record's, else y).")] = None,
+    max_side: Annotated[int, typer.Option("--max-side", help="Longest side of the output (of each panel with "
+                                          "--side-by-side) in px; 0: the photo's full size.")] = 2048,
 ):
     """Draw the mesh in a given pose over the photo (shaded, semi-transparent, with a contour)."""
     from .camera import Intrinsics, validate_bbox
@@ -218,6 +223,13 @@ def overlay_cmd(
     from .overlay import PoseFileError, draw_overlay, pose_from_record
     from .render import Renderer
 
+    from .atomic import check_output_file
+
+    check_output_file(out, "--out")
+    if max_side < 0:
+        from .errors import PfsError
+
+        raise PfsError(f"--max-side {max_side}: give a positive size in px, or 0 for the full size")
     record = _read_pose_record(pose)
     photo = load_image(image_path)
     mesh = load_mesh(mesh_path, up=up or record.get("up") or "y")
@@ -236,7 +248,7 @@ def overlay_cmd(
         intr = Intrinsics(fx, fy, cx, cy, photo.width, photo.height)
     with Renderer() as r:
         R, t, intr_used = pose_from_record(record, mesh, (photo.width, photo.height), r, intrinsics=intr, source=str(pose))
-        img = draw_overlay(photo, mesh, R, t, intr_used, r, side_by_side=side_by_side)
+        img = draw_overlay(photo, mesh, R, t, intr_used, r, side_by_side=side_by_side, max_side_px=max_side or None)
     save_image_atomic(img, out)
     _console().print(f"[green]wrote[/] {out}")
 
@@ -324,6 +336,9 @@ def embed_shape_cmd(
         from .embedding import EmbeddingError
 
         raise EmbeddingError(f"{out}: embedding files end in .npz; choose an .npz output path")
+    from .atomic import check_output_file
+
+    check_output_file(out, "--out")  # before the work
     predictor = _predictor(weights, bf16, tta=tta, tta_passes=tta_passes)
     t0 = time.perf_counter()
     mesh = load_mesh(mesh_path, up=up)
@@ -403,17 +418,24 @@ def predict_cmd(
     tta: TtaOpt = True,
     tta_passes: TtaPassesOpt = 8,
     refine: RefineOpt = True,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="A folder run: start --out afresh instead of "
+                                            "skipping the images it already holds.")] = False,
     as_json: JsonOpt = False,
 ):
-    """Estimate the object's pose in a photo or a folder of photos."""
+    """Estimate the object's pose in a photo or a folder of photos.
+
+    A folder run with --out writes each record as soon as it is made (JSON Lines, valid at any moment),
+    and a rerun with the same --out skips the images already there (--overwrite starts afresh).
+    """
     import time
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
+    from .atomic import JsonlWriter, check_output_dir, check_output_file, read_jsonl
     from .camera import validate_bbox
     from .embedding import is_embedding_path, load_embedding
     from .errors import PfsError
-    from .images import alpha_bbox, load_image
+    from .images import MAX_IMAGE_PIXELS, alpha_bbox, load_image
     from .mesh import load_mesh
     from .predict import pose_record, read_boxes_file
 
@@ -424,6 +446,16 @@ def predict_cmd(
         overlay_dir = Path(".")
     if top_k < 1:
         raise PfsError(f"--top-k {top_k}: must be at least 1")
+    if batch_size < 1:
+        raise PfsError(f"--batch-size {batch_size}: must be at least 1")
+    # outputs are checked before any work, and nothing is written until a record exists
+    if out is not None:
+        check_output_file(out, "--out")
+    if overlay_dir is not None:
+        check_output_dir(overlay_dir, "--overlay-dir")
+    previous, broken_tail = [], False
+    if out is not None and not single and out.exists() and not overwrite:
+        previous, broken_tail = read_jsonl(out)
     box_for = None
     if bbox is not None:
         bp = Path(bbox)
@@ -434,17 +466,19 @@ def predict_cmd(
             fixed = _four(bbox, "--bbox")
             box_for = lambda f: (fixed, "given")  # noqa: E731
     intr_for = _intrinsics_option(intrinsics)
+    emb = load_embedding(shape) if is_embedding_path(shape) else None  # a bad file is refused before the weights load
     predictor = _predictor(weights, bf16, batch_size, tta, tta_passes, refine)
     t0 = time.perf_counter()
-    if is_embedding_path(shape):
-        emb = load_embedding(shape)
+    if emb is not None:
         predictor.check_embedding(emb, str(shape))
         mesh_source = {"mesh": emb.meta["mesh"]["path"], "embedding": str(shape), "mesh_sha256": emb.meta["mesh"]["sha256"]}
         up = emb.meta["mesh"]["up"]
+        _check_resumable(out, previous, mesh_source["mesh_sha256"], predictor.weights_id)
     else:
         mesh = load_mesh(shape, up=up)
-        emb = predictor.embed_mesh(mesh)
         mesh_source = {"mesh": str(shape), "embedding": None, "mesh_sha256": mesh.sha256}
+        _check_resumable(out, previous, mesh.sha256, predictor.weights_id)
+        emb = predictor.embed_mesh(mesh)
     embed_ms = (time.perf_counter() - t0) * 1000
     if overlay_dir is not None and predictor.mesh_for(emb) is None:
         raise PfsError(f"{shape}: the embedding's mesh {emb.meta['mesh']['path']} is gone or changed; "
@@ -453,72 +487,80 @@ def predict_cmd(
         print(f"warning: {shape}: the embedding's mesh {emb.meta['mesh']['path']} is gone or changed, so the "
               "viewpoints are not refined (pass the mesh itself, or --no-refine to silence this)", file=sys.stderr)
 
+    done_before = {r.get("image") for r in previous}
+    todo = [f for f in files if str(f) not in done_before]
     records, failures = [], []
+    writer = None
+    if out is not None and not single:
+        writer = JsonlWriter(out, keep=previous, append=bool(previous) and not broken_tail)
     console = _console()
+    if len(todo) < len(files):
+        console.print(f"{len(files) - len(todo)} of {len(files)} images already in {out}: skipped "
+                      "(--overwrite to predict them again)")
     progress = Progress(TextColumn("predicting"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                         console=console, transient=True, disable=single or not sys.stderr.isatty())
-    with progress:
-        task = progress.add_task("predict", total=len(files))
-        for s in range(0, len(files), batch_size):
-            batch = []
-            t_load = time.perf_counter()
-            for f in files[s : s + batch_size]:
-                try:
-                    img = load_image(f, keep_alpha=True)
-                    source = "full-image"
-                    box = None
-                    if box_for is not None:
-                        box, source = box_for(f)
-                        if box is None:
-                            raise PfsError(f"{f}: no box for this image in {bbox}")
-                    elif img.mode == "RGBA":
-                        box, source = alpha_bbox(img), "alpha"
-                        if box is None:
-                            box, source = (0, 0, img.width, img.height), "full-image"
-                    if box is None:
-                        box = (0, 0, img.width, img.height)
-                    box = validate_bbox(box, img.width, img.height)
-                    img = img.convert("RGB")
-                    K = intr_for(img.width, img.height) if intr_for else None
-                    batch.append((f, img, box, source, K))
-                except PfsError as e:
-                    failures.append((f, str(e)))
-                    progress.advance(task)
-            if not batch:
-                continue
-            load_ms = (time.perf_counter() - t_load) * 1000 / len(batch)
-            t_net = time.perf_counter()
-            ests = predictor.predict([b[1] for b in batch], [b[2] for b in batch], emb,
-                                     intrinsics=[b[4] for b in batch], top_k=top_k)
-            net_ms = (time.perf_counter() - t_net) * 1000 / len(batch)
-            for (f, img, _box, source, K), est in zip(batch, ests):
-                rec = pose_record(est, image=str(f), image_size=img.size, mesh_source=mesh_source,
-                                  weights_id=predictor.weights_id, bbox_source=source, intrinsics=K,
-                                  intrinsics_source="given" if K is not None else None, up=up,
-                                  timing_ms={"load": load_ms, "network_and_placement": net_ms,
-                                             "embed_shape_once": embed_ms})
-                if overlay_dir is not None:
-                    ov = overlay_dir / f"{f.stem}_overlay.png"
+    try:
+        with progress:
+            task = progress.add_task("predict", total=len(todo))
+            for chunk in _batches(todo, batch_size, MAX_IMAGE_PIXELS):
+                batch = []
+                t_load = time.perf_counter()
+                for f in chunk:
                     try:
-                        _draw_prediction_overlay(predictor, emb, img, est, K, ov)
-                        rec["overlay"] = str(ov)
+                        img = load_image(f, keep_alpha=True)
+                        source = "full-image"
+                        box = None
+                        if box_for is not None:
+                            box, source = box_for(f)
+                            if box is None:
+                                raise PfsError(f"{f}: no box for this image in {bbox}")
+                        elif img.mode == "RGBA":
+                            box, source = alpha_bbox(img), "alpha"
+                            if box is None:
+                                box, source = (0, 0, img.width, img.height), "full-image"
+                        if box is None:
+                            box = (0, 0, img.width, img.height)
+                        box = validate_bbox(box, img.width, img.height)
+                        if img.mode != "RGB":
+                            img = img.convert("RGB")
+                        K = intr_for(img.width, img.height) if intr_for else None
+                        batch.append((f, img, box, source, K))
                     except PfsError as e:
-                        failures.append((f, f"overlay: {e}"))
-                records.append(rec)
-                progress.advance(task)
+                        failures.append((f, str(e)))
+                        progress.advance(task)
+                if not batch:
+                    continue
+                load_ms = (time.perf_counter() - t_load) * 1000 / len(batch)
+                t_net = time.perf_counter()
+                ests = predictor.predict([b[1] for b in batch], [b[2] for b in batch], emb,
+                                         intrinsics=[b[4] for b in batch], top_k=top_k)
+                net_ms = (time.perf_counter() - t_net) * 1000 / len(batch)
+                for (f, img, _box, source, K), est in zip(batch, ests):
+                    rec = pose_record(est, image=str(f), image_size=img.size, mesh_source=mesh_source,
+                                      weights_id=predictor.weights_id, bbox_source=source, intrinsics=K,
+                                      intrinsics_source="given" if K is not None else None, up=up,
+                                      timing_ms={"load": load_ms, "network_and_placement": net_ms,
+                                                 "embed_shape_once": embed_ms})
+                    if overlay_dir is not None:
+                        ov = overlay_dir / f"{f.stem}_overlay.png"
+                        try:
+                            _draw_prediction_overlay(predictor, emb, img, est, K, ov)
+                            rec["overlay"] = str(ov)
+                        except PfsError as e:
+                            failures.append((f, f"overlay: {e}"))
+                    records.append(rec)
+                    if writer is not None:
+                        writer.write(rec)
+                    if as_json and not single:
+                        print(json.dumps(rec), flush=True)
+                    progress.advance(task)
+    finally:
+        if writer is not None:
+            writer.close()
 
-    if out is not None:
-        if single and records:
-            write_json_atomic(out, records[0])
-        else:
-            _write_jsonl_atomic(out, records)
-    if as_json:
-        if single and records:
-            print(json.dumps(records[0], indent=2))
-        else:
-            for r in records:
-                print(json.dumps(r))
-    elif out is None and single and records:
+    if out is not None and single and records:
+        write_json_atomic(out, records[0])
+    if single and records and (as_json or out is None):
         print(json.dumps(records[0], indent=2))
     total = time.perf_counter() - t_start
     if single and failures:
@@ -526,12 +568,42 @@ def predict_cmd(
     if single and records and records[0].get("overlay"):
         console.print(f"overlay: {records[0]['overlay']}")
     if not single:
-        console.print(f"{len(records)} of {len(files)} images predicted in {total:.1f} s"
-                      + (f", {len(skipped)} non-image files skipped" if skipped else ""))
+        console.print(f"{len(records)} of {len(todo)} images predicted in {total:.1f} s"
+                      + (f" ({len(files) - len(todo)} done before)" if len(todo) < len(files) else "")
+                      + (f", {len(skipped)} non-image files skipped" if skipped else "")
+                      + (f"; records in {out}" if out is not None and (records or previous) else ""))
     for f, why in failures:
         print(f"failed: {why}" if str(f) in why else f"failed: {f}: {why}", file=sys.stderr)
     if failures:
         raise typer.Exit(1)
+
+
+def _batches(files, batch_size, max_pixels):
+    """Chunks of at most batch_size files and, past the first file, at most max_pixels pixels in all
+    (read from the headers): a batch of big photos holds no more decoded pixels than one such photo."""
+    from .images import header_pixels
+
+    chunk, px = [], 0
+    for f in files:
+        n = header_pixels(f)
+        if chunk and (len(chunk) >= batch_size or px + n > max_pixels):
+            yield chunk
+            chunk, px = [], 0
+        chunk.append(f)
+        px += n
+    if chunk:
+        yield chunk
+
+
+def _check_resumable(out, previous: list[dict], mesh_sha256: str, weights_id: dict) -> None:
+    """Refuse to add records to a JSON Lines file that holds records of another mesh or weights."""
+    from .errors import PfsError
+
+    for r in previous:
+        w = r.get("weights") if isinstance(r.get("weights"), dict) else {}
+        if r.get("mesh_sha256") != mesh_sha256 or w.get("sha256") != weights_id.get("sha256"):
+            raise PfsError(f"--out {out}: holds records of another mesh or other weights ({r.get('image')}); "
+                           "pass --overwrite to start it afresh, or choose another --out")
 
 
 def _draw_prediction_overlay(predictor, emb, img, est, K, path):
@@ -546,12 +618,6 @@ def _draw_prediction_overlay(predictor, emb, img, est, K, path):
         intr = assumed_intrinsics(img.width, img.height)
         R, t = place_in_box(mesh, est.R_norm2cam, est.bbox, intr, predictor.renderer)
     save_image_atomic(draw_overlay(img, mesh, R, t, intr, predictor.renderer), path)
-
-
-def _write_jsonl_atomic(path: Path, records) -> None:
-    from .atomic import write_text_atomic
-
-    write_text_atomic(path, "".join(json.dumps(r) + "\n" for r in records))
 
 
 @eval_app.command("bop")
@@ -588,6 +654,10 @@ def eval_bop_cmd(
             raise PfsError(f"--objects {objects!r}: expected comma-separated integers") from None
     if not 0.0 <= min_visib <= 1.0:
         raise PfsError(f"--min-visib {min_visib}: must be in [0, 1]")
+    if out is not None:
+        from .atomic import check_output_dir
+
+        check_output_dir(out, "--out")
     predictor = _predictor(weights, bf16, tta=tta, tta_passes=tta_passes, refine=refine)
     extra = None
     if baseline_weights:
@@ -885,6 +955,10 @@ def eval_synthetic_cmd(
     from .weights import DEFAULT_WEIGHTS_NAME
 
     _check_tta_passes(tta_passes)
+    if out is not None:
+        from .atomic import check_output_dir
+
+        check_output_dir(out, "--out")
     rep = evaluate_synthetic(weights or DEFAULT_WEIGHTS_NAME, testset, out_dir=out, bf16=bf16, limit=limit,
                              random_shape=random_shape, tta=list(tta_transforms(tta_passes)) if tta else False,
                              refine=refine)
