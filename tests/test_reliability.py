@@ -139,7 +139,7 @@ def _folder(tmp_path, n):
 
 
 def test_interrupted_folder_run_keeps_its_records_and_a_rerun_skips_them(tmp_path, horse_npz):
-    n = 48  # enough that the run is still going when it is interrupted, on a fast CPU too
+    n = 16  # enough that the run is still going when it is interrupted (one photo a batch: 0.1-1 s each)
     folder = _folder(tmp_path, n)
     out = tmp_path / "poses.jsonl"
     args = [*PFS, "predict", str(folder), str(horse_npz), "--bbox", BOX, "--out", str(out),
@@ -204,7 +204,7 @@ def test_bad_training_configs_are_one_line(tmp_path, config, expect):
 
 # --- no file is ever unpickled -------------------------------------------------------------------
 def test_comparator_checkpoint_with_python_objects_is_refused(tmp_path):
-    from pfs_cli.comparator_training import read_checkpoint
+    from pfs_cli.train.comparator_tune import read_checkpoint
     from pfs_cli.errors import PfsError
 
     marker = tmp_path / "pwned"

@@ -1,0 +1,122 @@
+"""`pfs eval bop` and `pfs eval synthetic`: accuracy reports."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from .app import boundary, eval_app
+from .options import (
+    Bf16Opt,
+    JsonOpt,
+    RefineOpt,
+    TtaOpt,
+    TtaPassesOpt,
+    WeightsOpt,
+    check_tta_passes,
+    make_predictor,
+    num,
+    pct,
+    stderr_console,
+)
+
+
+@eval_app.command("bop")
+@boundary
+def eval_bop_cmd(
+    dataset: Annotated[Path, typer.Argument(metavar="DATASET_DIR", help="A BOP-format dataset folder (models/, test/...).")],
+    split: Annotated[str, typer.Option(help="Split folder inside the dataset.")] = "test",
+    objects: Annotated[Optional[str], typer.Option(help="Object ids, comma-separated (default: all with models).")] = None,
+    min_visib: Annotated[float, typer.Option("--min-visib", help="Keep instances with visib_fract at least this.")] = 0.8,
+    box: Annotated[str, typer.Option(help="Boxes: gt_visib (the paper's protocol), gt_obj, or a JSON file of boxes.")] = "gt_visib",
+    weights: WeightsOpt = None,
+    baseline_weights: Annotated[Optional[str], typer.Option("--baseline-weights", help="Also evaluate these weights "
+                                                            "(e.g. the shape-less Baseline) on the same instances.")] = None,
+    random_shape: Annotated[bool, typer.Option("--random-shape/--no-random-shape", help="Also run with each instance given "
+                                               "another object's mesh: what the 3D model adds.")] = False,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Folder for report.json, report.md and the plots.")] = None,
+    bf16: Bf16Opt = False,
+    tta: TtaOpt = True,
+    tta_passes: TtaPassesOpt = 8,
+    refine: RefineOpt = True,
+    as_json: JsonOpt = False,
+):
+    """Accuracy on a BOP-format dataset (real photos, ground-truth poses): Acc_pi/6, MedErr, ADD(-S)-0.1d."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from ..bop import run_bop_eval
+    from ..errors import PfsError
+
+    obj_ids = None
+    if objects:
+        try:
+            obj_ids = [int(v) for v in objects.split(",") if v.strip()]
+        except ValueError:
+            raise PfsError(f"--objects {objects!r}: expected comma-separated integers") from None
+    if not 0.0 <= min_visib <= 1.0:
+        raise PfsError(f"--min-visib {min_visib}: must be in [0, 1]")
+    if out is not None:
+        from ..atomic import check_output_dir
+
+        check_output_dir(out, "--out")
+    predictor = make_predictor(weights, bf16, tta=tta, tta_passes=tta_passes, refine=refine)
+    extra = None
+    if baseline_weights:
+        extra = {"baseline": make_predictor(baseline_weights, bf16, tta=tta, tta_passes=tta_passes, refine=refine)}
+    console = stderr_console()
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+                  console=console, transient=True, disable=not sys.stderr.isatty()) as bar:
+        tasks = {}
+
+        def progress(stage, done, total):
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total)
+            bar.update(tasks[stage], completed=done, total=total)
+
+        summary = run_bop_eval(dataset, predictor, split=split, objects=obj_ids, min_visib=min_visib, box=box,
+                               out_dir=out, random_shape=random_shape, extra_predictors=extra, progress=progress)
+    if as_json:
+        print(json.dumps(summary))
+    else:
+        console.print(f"{summary['n_instances']} instances: Acc_pi/6 {pct(summary['acc_pi6'])}, "
+                      f"MedErr {num(summary['median_err_deg'])} deg, ADD(-S)-0.1d {pct(summary['add_01d'])}"
+                      + (f"; report in {out}/" if out else ""))
+
+
+@eval_app.command("synthetic")
+@boundary
+def eval_synthetic_cmd(
+    testset: Annotated[Path, typer.Argument(metavar="TESTSET_DIR", help="Made by `pfs data build-testset`.")],
+    weights: WeightsOpt = None,
+    random_shape: Annotated[bool, typer.Option("--random-shape", help="Give each sample another mesh's shape.")] = False,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Folder for report.json and report.md.")] = None,
+    limit: Annotated[Optional[int], typer.Option(help="Only the first N samples.")] = None,
+    tta: TtaOpt = True,
+    tta_passes: TtaPassesOpt = 8,
+    refine: RefineOpt = True,
+    bf16: Bf16Opt = False,
+    as_json: JsonOpt = False,
+):
+    """Acc_pi/6 and MedErr on a synthetic test set of held-out meshes, per category and mean."""
+    from ..model.decode import tta_transforms
+    from ..synthetic_eval import evaluate_synthetic
+    from ..weights import DEFAULT_WEIGHTS_NAME
+
+    check_tta_passes(tta_passes)
+    if out is not None:
+        from ..atomic import check_output_dir
+
+        check_output_dir(out, "--out")
+    rep = evaluate_synthetic(weights or DEFAULT_WEIGHTS_NAME, testset, out_dir=out, bf16=bf16, limit=limit,
+                             random_shape=random_shape, tta=list(tta_transforms(tta_passes)) if tta else False,
+                             refine=refine)
+    if as_json:
+        print(json.dumps(rep))
+    else:
+        o, m = rep["overall"], rep["mean_over_categories"]
+        stderr_console().print(f"{o['n']} samples: Acc_pi/6 {o['acc_pi6']:.1f}%, MedErr {o['median_err_deg']:.1f} deg "
+                         f"(mean over categories {m['acc_pi6']:.1f}% / {m['median_err_deg']:.1f} deg)")
