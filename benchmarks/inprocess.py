@@ -14,9 +14,10 @@ import numpy  # noqa: F401
 import torch  # noqa: F401
 import trimesh  # noqa: F401
 
-from pfs_cli.render import _pyrender
+from pfs_cli.render import gl_platform
 
-_pyrender()
+gl_platform()  # before OpenGL is imported
+import pyrender  # noqa: E402,F401
 import pfs_cli.cli as cli  # noqa: E402
 import pfs_cli.mesh, pfs_cli.predict, pfs_cli.weights  # noqa: E401,E402,F401
 

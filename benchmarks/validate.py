@@ -12,7 +12,8 @@ import json
 
 import torch
 
-from pfs_cli.train import TrainConfig, _collate, evaluate_batches, make_datasets
+from pfs_cli.train import TrainConfig, evaluate_batches, make_datasets
+from pfs_cli.train.stream import collate_samples
 from pfs_cli.weights import load_weights
 
 if __name__ == "__main__":
@@ -27,7 +28,7 @@ if __name__ == "__main__":
     for w in a.weights:
         lw = load_weights(w)
         _, val_ds, _ = make_datasets(cfg, lw.config)
-        batches = [_collate([val_ds[k] for k in range(i, min(i + 32, len(val_ds)))]) for i in range(0, len(val_ds), 32)]
+        batches = [collate_samples([val_ds[k] for k in range(i, min(i + 32, len(val_ds)))]) for i in range(0, len(val_ds), 32)]
         r = evaluate_batches(lw.model, batches, "cpu", True)
         print(json.dumps({"weights": w, "sha256": lw.manifest["sha256"][:12], "config": a.config,
                           **{k: v for k, v in r.items() if k != "errors"}}), flush=True)

@@ -762,7 +762,7 @@ def run_bop_eval(
         summary["timing"] = timing
         return jsonable(summary)
 
-    from .report import REPORT_JSON, REPORT_MD, write_figures, write_report
+    from .report import REPORT_JSON, REPORT_MD, bop_report_doc, markdown_report, write_figures, write_report
 
     t0 = time.perf_counter()
     files = write_figures(out_dir, summary, records, meshes=meshes, dataset_root=ds.root,
@@ -774,5 +774,5 @@ def run_bop_eval(
     summary["out_dir"] = str(out_dir)
     summary["files"] = {**files, "report_json": str(Path(out_dir) / REPORT_JSON), "report_md": str(Path(out_dir) / REPORT_MD)}
     summary = jsonable(summary)
-    write_report(out_dir, summary, records)
+    write_report(out_dir, bop_report_doc(summary, records), markdown_report(summary))
     return summary

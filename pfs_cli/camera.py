@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import PfsError
+from .pose import vectors_to_rotation
 
 # OpenCV <-> OpenGL camera axes: flip y and z. Its own inverse.
 _CV_GL = np.diag([1.0, -1.0, -1.0])
@@ -78,9 +79,16 @@ def opencv_to_opengl(R_cv: np.ndarray, t_cv: np.ndarray | None = None):
 opengl_to_opencv = opencv_to_opengl
 
 
+def transform_points(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` points -> ``R @ p + t`` for each row, float64 (e.g. object -> camera with
+    ``R_obj2cam`` (3, 3) and ``t_obj2cam`` (3,))."""
+    p = np.asarray(points, dtype=np.float64)
+    return p @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64).reshape(1, 3)
+
+
 def project_points(points_obj: np.ndarray, R_obj2cam: np.ndarray, t_obj2cam: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Project Nx3 object points to Nx2 pixels (u, v) with an OpenCV camera."""
-    p_cam = np.asarray(points_obj, dtype=np.float64) @ np.asarray(R_obj2cam).T + np.asarray(t_obj2cam).reshape(1, 3)
+    p_cam = transform_points(points_obj, R_obj2cam, t_obj2cam)
     uvw = p_cam @ np.asarray(K, dtype=np.float64).T
     return uvw[:, :2] / uvw[:, 2:3]
 
@@ -185,16 +193,7 @@ def ray_direction(uv, K: np.ndarray) -> np.ndarray:
 
 def virtual_to_camera_rotation(ray_cam: np.ndarray) -> np.ndarray:
     """``R_virt2cam``: the smallest rotation taking the optical axis (0, 0, 1) onto ``ray_cam``."""
-    z = np.array([0.0, 0.0, 1.0])
-    r = np.asarray(ray_cam, dtype=np.float64)
-    r = r / np.linalg.norm(r)
-    axis = np.cross(z, r)
-    s, c = np.linalg.norm(axis), float(np.dot(z, r))
-    if s < 1e-12:
-        return np.eye(3)
-    k = axis / s
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
+    return vectors_to_rotation((0.0, 0.0, 1.0), ray_cam)
 
 
 def allocentric_to_egocentric(R_obj2virt: np.ndarray, ray_cam: np.ndarray) -> np.ndarray:

@@ -27,6 +27,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from .camera import transform_points
 from .pose import geodesic_error_deg
 
 ACC_THRESHOLD_DEG = 30.0  # Acc_pi/6
@@ -52,11 +53,6 @@ def symmetric_rotation_error_deg(R_pred: np.ndarray, R_gt: np.ndarray, symmetrie
     errs = [geodesic_error_deg(R_pred, R_gt)]
     errs += [geodesic_error_deg(R_pred, R_gt @ np.asarray(R_s, dtype=np.float64)) for R_s, _ in symmetries]
     return min(errs)
-
-
-def transform_points(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """``(N, 3)`` points -> ``R @ p + t`` for each row."""
-    return np.asarray(points, dtype=np.float64) @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64).reshape(1, 3)
 
 
 def add_error(R_pred, t_pred, R_gt, t_gt, points: np.ndarray) -> float:

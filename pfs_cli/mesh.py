@@ -14,13 +14,13 @@ Frames (see :mod:`pfs_cli.pose`):
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import file_sha256
 from .errors import PfsError
 
 UP_AXES = ("x", "y", "z", "-x", "-y", "-z")
@@ -50,14 +50,6 @@ def up_rotation(up: str) -> np.ndarray:
     if up not in table:
         raise MeshError(f"unknown up axis {up!r}: use one of {', '.join(UP_AXES)}")
     return np.array(table[up], dtype=np.float64)
-
-
-def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass

@@ -25,6 +25,7 @@ from .camera import (
     bbox_center,
     project_points,
     ray_direction,
+    transform_points,
     translation_on_ray,
 )
 
@@ -35,6 +36,15 @@ MAX_HULL_POINTS = 4000
 def assumed_intrinsics(width: int, height: int) -> Intrinsics:
     """Intrinsics assumed for a photo without calibration: square pixels, centred, 50 deg vertical FoV."""
     return Intrinsics.from_fov(width, height, ASSUMED_FOV_Y_DEG)
+
+
+def depth_from_box(bbox_xywh, intrinsics: Intrinsics) -> float:
+    """The depth (camera z, in ``norm`` units: bounding-sphere radii) at which the unit bounding
+    sphere's diameter spans the box's longer side: ``f * 2 / max(w, h)`` with ``f`` the mean focal
+    length in pixels (a small-angle estimate; a side under 1 px counts as 1 px)."""
+    side = max(float(bbox_xywh[2]), float(bbox_xywh[3]), 1.0)
+    f = 0.5 * (intrinsics.fx + intrinsics.fy)
+    return f * 2.0 / side
 
 
 def hull_points(mesh) -> np.ndarray:
@@ -58,15 +68,14 @@ def place_in_box(mesh, R_obj2virt: np.ndarray, bbox_xywh, intrinsics: Intrinsics
     """
     x, y, w, h = (float(v) for v in bbox_xywh)
     K = intrinsics.K
-    f = 0.5 * (intrinsics.fx + intrinsics.fy)
-    depth = max(f * 2.0 / max(w, h), 1.05)  # unit sphere: diameter 2 spans about the box; stay in front
+    depth = max(depth_from_box(bbox_xywh, intrinsics), 1.05)  # the unit sphere spans about the box; stay in front
     target_c = bbox_center(bbox_xywh)
     aim = target_c.copy()
     R = allocentric_to_egocentric(R_obj2virt, ray_direction(target_c, K))
     pts = hull_points(mesh)
     for _ in range(iterations):
         t = translation_on_ray(ray_direction(aim, K), depth)
-        if (pts @ R.T + t)[:, 2].min() <= 1e-6:  # part of the object behind the camera: back off
+        if transform_points(pts, R, t)[:, 2].min() <= 1e-6:  # part of the object behind the camera: back off
             depth *= 1.5
             continue
         uv = project_points(pts, R, t, K)

@@ -46,6 +46,15 @@ object +X goes to image right, object +Z (up) to image up (-y_cam), object +Y
 At |e| = 90 azimuth and in-plane are not separable; :func:`rotation_to_viewpoint`
 then returns azimuth 0 and puts everything in the in-plane angle.
 
+Rotation builders
+-----------------
+Every rotation matrix of pfs is built here, by a ``<source>_to_rotation`` function
+(3x3 float64, proper, acting on column vectors: ``p' = R @ p``; angles in degrees;
+right-handed: a positive angle turns counter-clockwise seen from the tip of the axis):
+:func:`viewpoint_to_rotation`, :func:`angle_to_rotation_x` / ``_y`` / ``_z``,
+:func:`axis_angle_to_rotation`, :func:`vectors_to_rotation`,
+:func:`quaternion_to_rotation` and :func:`random_rotation`.
+
 Bins (the network's heads)
 --------------------------
 15 deg bins: azimuth 24 bins over [0, 360), elevation 12 bins over [-90, 90],
@@ -123,10 +132,87 @@ def camera_direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
     return np.array([math.sin(a) * math.cos(e), -math.cos(a) * math.cos(e), math.sin(e)])
 
 
-def rot_z(angle_rad: float) -> np.ndarray:
-    """Rotation by ``angle_rad`` about the z axis (x towards y)."""
-    c, s = math.cos(angle_rad), math.sin(angle_rad)
+# --- rotation builders (conventions: module doc, "Rotation builders") ----------------------------
+
+
+def angle_to_rotation_x(angle_deg: float) -> np.ndarray:
+    """3x3 rotation by ``angle_deg`` (degrees) about +X, turning +Y towards +Z:
+    ``[[1, 0, 0], [0, c, -s], [0, s, c]]``."""
+    t = math.radians(angle_deg)
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def angle_to_rotation_y(angle_deg: float) -> np.ndarray:
+    """3x3 rotation by ``angle_deg`` (degrees) about +Y, turning +Z towards +X:
+    ``[[c, 0, s], [0, 1, 0], [-s, 0, c]]``."""
+    t = math.radians(angle_deg)
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def angle_to_rotation_z(angle_deg: float) -> np.ndarray:
+    """3x3 rotation by ``angle_deg`` (degrees) about +Z, turning +X towards +Y:
+    ``[[c, -s, 0], [s, c, 0], [0, 0, 1]]``. In ``obj`` (+Z up): counter-clockwise seen from above."""
+    t = math.radians(angle_deg)
+    c, s = math.cos(t), math.sin(t)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _rodrigues(k: np.ndarray, sin: float, cos: float) -> np.ndarray:
+    """Rodrigues' formula: the rotation about the unit axis ``k`` (3,) by the angle of ``sin`` and ``cos``."""
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + sin * K + (1 - cos) * (K @ K)
+
+
+def axis_angle_to_rotation(axis, angle_deg: float) -> np.ndarray:
+    """3x3 rotation by ``angle_deg`` (degrees, right-handed) about ``axis`` ((3,), any length but zero).
+
+    Raises ValueError for a zero or non-finite axis.
+    """
+    n = float(np.linalg.norm(axis))
+    if not (math.isfinite(n) and n > 0.0):
+        raise ValueError(f"rotation axis must be non-zero and finite, got {axis!r}")
+    k = np.asarray(axis, float) / n
+    t = math.radians(angle_deg)
+    return _rodrigues(k, math.sin(t), math.cos(t))
+
+
+def vectors_to_rotation(v_from, v_to) -> np.ndarray:
+    """The smallest 3x3 rotation taking the direction of ``v_from`` (3,) onto that of ``v_to`` (3,)
+    (lengths do not matter, neither may be zero): about ``v_from x v_to``, by the angle between them.
+    Opposite directions: a half turn about an axis perpendicular to ``v_from``."""
+    a = np.asarray(v_from, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    b = np.asarray(v_to, dtype=np.float64)
+    b = b / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(np.dot(a, b))
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, np.eye(3)[int(np.argmin(np.abs(a)))])
+        return _rodrigues(perp / np.linalg.norm(perp), 0.0, -1.0)
+    return _rodrigues(axis / s, s, c)
+
+
+def quaternion_to_rotation(q_wxyz) -> np.ndarray:
+    """3x3 rotation of a quaternion ``(w, x, y, z)`` ((4,), scalar first: roma and scipy put it last),
+    normalised here (any length but zero)."""
+    q = np.asarray(q_wxyz, dtype=np.float64)
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """A 3x3 rotation uniformly distributed on SO(3) (of a random unit quaternion)."""
+    return quaternion_to_rotation(rng.normal(size=4))
 
 
 def viewpoint_to_rotation(vp: Viewpoint) -> np.ndarray:
@@ -136,7 +222,7 @@ def viewpoint_to_rotation(vp: Viewpoint) -> np.ndarray:
     r = np.array([math.cos(a), math.sin(a), 0.0])
     d = np.cross(f, r)
     R_view = np.stack([r, d, f])
-    return rot_z(-math.radians(vp.inplane_deg)) @ R_view
+    return angle_to_rotation_z(-vp.inplane_deg) @ R_view
 
 
 def rotation_to_viewpoint(R_obj2cam: np.ndarray) -> Viewpoint:
@@ -149,22 +235,9 @@ def rotation_to_viewpoint(R_obj2cam: np.ndarray) -> Viewpoint:
     else:
         a = math.degrees(math.atan2(-f[0], f[1]))
     R_view = viewpoint_to_rotation(Viewpoint(a, e, 0.0))
-    Rz = R @ R_view.T  # = rot_z(-i)
+    Rz = R @ R_view.T  # = angle_to_rotation_z(-i)
     i = -math.degrees(math.atan2(Rz[1, 0], Rz[0, 0]))
     return Viewpoint(a, e, i)
-
-
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """A rotation uniformly distributed on SO(3) (from a random unit quaternion w, x, y, z)."""
-    q = rng.normal(size=4)
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def project_to_so3(R: np.ndarray) -> np.ndarray:
@@ -198,11 +271,3 @@ def bin_to_angle(angle: str, bin_index, offset=0.0, bin_size_deg: float = BIN_SI
     rel = (np.asarray(bin_index, dtype=np.float64) + 0.5 + np.asarray(offset, dtype=np.float64) / 2.0) * bin_size_deg
     rel = rel % span if periodic else np.clip(rel, 0.0, span)
     return rel + low
-
-
-def axis_angle_to_rotation(axis, angle_deg: float) -> np.ndarray:
-    """The rotation by ``angle_deg`` about ``axis`` (any length but zero; Rodrigues' formula)."""
-    k = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    t = math.radians(angle_deg)
-    return np.eye(3) + math.sin(t) * K + (1 - math.cos(t)) * (K @ K)

@@ -24,6 +24,7 @@ from .embedding import EmbeddingError, ShapeEmbedding, embedding_meta
 from .errors import PfsError
 from .images import resize_and_pad
 from .pose import CONVENTION_ID, Viewpoint, viewpoint_to_rotation
+from .placement import depth_from_box
 from .refine import ALTERNATIVES_CONSIDERED, Refiner, can_refine, distance_from_box
 
 RECORD_SCHEMA = "pfs-pose/1"
@@ -141,7 +142,7 @@ class Predictor:
         30 for shifts 0/30, where the grid has half the renders)."""
         import torch
 
-        from .data.dataset import select_views
+        from .views import select_views
 
         cfg = self.config
         step = float(tta_grid_step_deg(cfg.view_azimuths_deg, [s for s, _ in transforms]))
@@ -304,7 +305,7 @@ class Predictor:
         else:
             ray = ray_direction(bbox_center(bbox), intr.K)
             R_n = allocentric_to_egocentric(R_allo, ray)
-            t_n = translation_on_ray(ray, 0.5 * (intr.fx + intr.fy) * 2.0 / max(bbox[2], bbox[3]))
+            t_n = translation_on_ray(ray, depth_from_box(bbox, intr))
             note = "estimated roughly from the bounding sphere (the mesh file was not found to fit the box exactly)"
         t_center = t_n / scale  # file units
         return PoseEstimate(vp, rec["confidence"], rec["alternatives"], R_n @ R_orig2canon, t_center - R_n @ center,

@@ -22,13 +22,14 @@ on llvmpipe). Measured in benchmarks/trials.md (sessions 8, 9 and 11) and benchm
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .camera import Intrinsics, mask_to_bbox, network_crop_box
-from .pose import Viewpoint, geodesic_error_deg, rotation_to_viewpoint, viewpoint_to_rotation
+from .placement import depth_from_box
+from .pose import (Viewpoint, angle_to_rotation_x, angle_to_rotation_y, angle_to_rotation_z, geodesic_error_deg,
+                   rotation_to_viewpoint, viewpoint_to_rotation)
 
 
 ALTERNATIVES_CONSIDERED = 8  # how many of the network's top viewpoints the callers decode for the starts
@@ -95,24 +96,21 @@ def can_refine(config) -> bool:
     return getattr(config, "match_encoder", None) == "effnet_lite0"
 
 
-def _axis_rotation(axis: int, angle_deg: float) -> np.ndarray:
-    c, s = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
-    i, j = [k for k in range(3) if k != axis]
-    R = np.eye(3)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
-
-
+# One step about the camera's x, y and z axes, by an angle in degrees. About y the step turns x
+# towards z (a right-handed turn by minus the angle), as the search was measured with: the moves
+# come in +- pairs, so the sign only sets the order in which they are tried.
+_CAMERA_AXIS_TURNS = (angle_to_rotation_x, lambda angle_deg: angle_to_rotation_y(-angle_deg), angle_to_rotation_z)
 _GRID_MOVES = [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1) if (i, j, k) != (0, 0, 0)]
 _AXIS_MOVES = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
 
 
 def move(R_obj2cam: np.ndarray, steps: tuple[int, int, int], step_deg: float) -> np.ndarray:
-    """``R_obj2cam`` turned by ``steps * step_deg`` about the camera's x, y and z axes (in that order)."""
+    """``R_obj2cam`` turned by ``steps * step_deg`` about the camera's x, y and z axes (in that order;
+    the y turn is left-handed: :data:`_CAMERA_AXIS_TURNS`)."""
     D = np.eye(3)
     for axis, n in enumerate(steps):
         if n:
-            D = _axis_rotation(axis, n * step_deg) @ D
+            D = _CAMERA_AXIS_TURNS[axis](n * step_deg) @ D
     return D @ R_obj2cam
 
 
@@ -122,13 +120,12 @@ def flipped(vp: Viewpoint) -> Viewpoint:
 
 
 def distance_from_box(bbox_xywh, intrinsics: Intrinsics | None, default: float) -> float:
-    """The camera distance in radii at which the unit bounding sphere spans the box's longer side
-    (an over-estimate by the share of the sphere the object does not fill: harmless for the
-    perspective), or ``default`` without intrinsics."""
+    """The refinement's camera distance in radii: :func:`pfs_cli.placement.depth_from_box` (the unit
+    bounding sphere spans the box's longer side; an over-estimate by the share of the sphere the object
+    does not fill, harmless for the perspective) clipped to [1.5, 200], or ``default`` without intrinsics."""
     if intrinsics is None:
         return float(default)
-    side = max(float(bbox_xywh[2]), float(bbox_xywh[3]), 1.0)
-    return float(np.clip(0.5 * (intrinsics.fx + intrinsics.fy) * 2.0 / side, 1.5, 200.0))
+    return float(np.clip(depth_from_box(bbox_xywh, intrinsics), 1.5, 200.0))
 
 
 class Refiner:

@@ -11,6 +11,13 @@
   inside each worker process (never fork after a GL context exists).
 * Styles: ``grey`` (untextured, headlight-lit, as the paper's views) or
   ``color`` (the mesh's own texture / vertex colours, grey where it has none).
+* Lighting: each style has its own (:meth:`Lighting.default`: ambient light, a
+  headlight and a light from the camera's upper left); ``render(...,
+  lighting=Lighting(...))`` sets other light strengths and colours, adds lights
+  fixed in the object frame and overrides the material's roughness / metalness,
+  for that render only (the next render without ``lighting`` has the default).
+* Scenes are kept per ``(mesh object, style)``; :meth:`Renderer.forget` drops
+  them (a mesh used once, or before a freed mesh's ``id`` can be reused).
 """
 
 from __future__ import annotations
@@ -19,14 +26,14 @@ import atexit
 import ctypes.util
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .errors import PfsError
 
 from .camera import Intrinsics, mask_to_bbox, opencv_to_opengl
-from .pose import Viewpoint, viewpoint_to_rotation
+from .pose import Viewpoint, angle_to_rotation_x, angle_to_rotation_y, viewpoint_to_rotation
 
 DEFAULT_VIEW_ELEVATIONS_DEG = (0.0, 30.0)
 DEFAULT_VIEW_AZIMUTHS_DEG = (0.0, 60.0, 120.0, 180.0, 240.0, 300.0)
@@ -72,6 +79,102 @@ class RenderResult:
     @property
     def rgba(self) -> np.ndarray:
         return np.dstack([self.color, (self.mask * 255).astype(np.uint8)])
+
+
+def _rgb(value) -> tuple[float, float, float]:
+    rgb = tuple(float(c) for c in np.broadcast_to(np.asarray(value, dtype=np.float64), (3,)))
+    if not all(0.0 <= c <= 1.0 for c in rgb):
+        raise ValueError(f"an RGB colour has components in [0, 1], got {rgb}")
+    return rgb
+
+
+@dataclass(frozen=True)
+class Light:
+    """A directional light: ``intensity`` (pyrender's units) and RGB ``color`` in [0, 1].
+
+    ``from_obj``: ``None`` for the two camera lights of :class:`Lighting` (posed with the camera by
+    :meth:`Renderer.render`); for an object light, the direction of the norm (object) frame the light
+    comes FROM (it shines along ``-from_obj``), fixed to the object whatever the camera pose.
+    """
+
+    intensity: float
+    color: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    from_obj: tuple[float, float, float] | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "intensity", float(self.intensity))
+        object.__setattr__(self, "color", _rgb(self.color))
+        if self.from_obj is not None:
+            d = tuple(float(c) for c in np.asarray(self.from_obj, dtype=np.float64).reshape(3))
+            if not np.linalg.norm(d) > 0:
+                raise ValueError("a light's from_obj direction must be non-zero")
+            object.__setattr__(self, "from_obj", d)
+
+
+@dataclass(frozen=True)
+class Lighting:
+    """The lights and material of a render (``Renderer.render(..., lighting=...)``).
+
+    The camera lights move with the camera: ``headlight`` along the optical axis, ``side_light``
+    from the camera's upper left (turned 40 deg about its x axis, then -35 deg about its y axis).
+    ``object_lights`` (each with ``from_obj``) are fixed in the object frame. ``roughness`` /
+    ``metallic``: the metallic-roughness factors of every material of the mesh; ``None`` keeps the
+    mesh's own. :meth:`default` gives a style's lighting, the one of a render without ``lighting``.
+    """
+
+    ambient: tuple[float, float, float]  # RGB ambient light
+    headlight: Light
+    side_light: Light
+    object_lights: tuple[Light, ...] = ()
+    roughness: float | None = None
+    metallic: float | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "ambient", _rgb(self.ambient))
+        object.__setattr__(self, "object_lights", tuple(self.object_lights))
+        if self.headlight.from_obj is not None or self.side_light.from_obj is not None:
+            raise ValueError("the headlight and side light move with the camera: give them no from_obj")
+        if any(light.from_obj is None for light in self.object_lights):
+            raise ValueError("an object light needs its from_obj direction")
+        for name in ("roughness", "metallic"):
+            v = getattr(self, name)
+            if v is not None:
+                if not 0.0 <= float(v) <= 1.0:
+                    raise ValueError(f"lighting {name} must be in [0, 1], got {v}")
+                object.__setattr__(self, name, float(v))
+
+    @classmethod
+    def default(cls, style: str) -> "Lighting":
+        """The lighting of a style's scene: white headlight 1.6, side light 1.0, ambient 0.25 (grey) / 0.4 (color)."""
+        if style not in ("grey", "color"):
+            raise ValueError(f"unknown render style {style!r} (grey or color)")
+        ambient = 0.25 if style == "grey" else 0.4
+        return cls(ambient=(ambient,) * 3, headlight=Light(1.6), side_light=Light(1.0))
+
+
+def _light_pose(from_obj) -> np.ndarray:
+    """Pose of a pyrender directional light shining along ``-from_obj`` (OpenGL lights shine along -z)."""
+    direction = np.asarray(from_obj, dtype=np.float64)
+    z = direction / np.linalg.norm(direction)
+    x = np.cross([0.0, 0.0, 1.0], z)
+    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0.0, 0.0])
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
+    return pose
+
+
+@dataclass
+class _Scene:
+    """A cached pyrender scene of one (mesh, style) and the lighting it is set to now."""
+
+    mesh: object  # held, so that its id cannot be reused while the scene is cached
+    scene: object
+    mesh_node: object
+    cam_node: object
+    camera_lights: list  # [headlight node, side light node]
+    lighting: Lighting
+    materials: list  # (material, default roughnessFactor, default metallicFactor) of each primitive
+    object_light_nodes: list = field(default_factory=list)
 
 
 def fit_fov_deg(distance: float, margin: float = 1.0) -> float:
@@ -120,7 +223,7 @@ class Renderer:
     """A reusable offscreen renderer. ``with Renderer() as r: ...`` or call :meth:`close`."""
 
     def __init__(self):
-        self._scenes: dict = {}  # (id(mesh), style) -> (mesh, scene, mesh_node, cam_node, light_nodes)
+        self._scenes: dict[tuple[int, str], _Scene] = {}  # (id(mesh), style) -> its scene
 
     def __enter__(self):
         return self
@@ -133,13 +236,31 @@ class Renderer:
         (pyrender's EGL delete calls eglTerminate, which would kill every other context too)."""
         self._scenes.clear()
 
+    def forget(self, mesh=None) -> None:
+        """Drop the cached scenes of ``mesh`` (every style), or all of them when ``mesh`` is None.
+
+        Scenes are keyed by ``id(mesh)``: forget a mesh used only once (its scene would stay until the
+        cache is full), and forget everything before a mesh is freed and a new one loaded in a loop."""
+        if mesh is None:
+            self._scenes.clear()
+            return
+        for key in [k for k, entry in self._scenes.items() if entry.mesh is mesh]:
+            del self._scenes[key]
+
     def _context(self, width: int, height: int):
         return _shared_context(width, height)
 
-    def _scene(self, mesh, style: str):
+    def _scene(self, mesh, style: str, lighting: Lighting | None = None) -> _Scene:
+        """The cached scene of (mesh, style), set to ``lighting`` (None: the style's default)."""
         key = (id(mesh), style)  # the entry holds the mesh, so its id cannot be reused while cached
-        if key in self._scenes and self._scenes[key][0] is mesh:
-            return self._scenes[key][1:]
+        entry = self._scenes.get(key)
+        if entry is None or entry.mesh is not mesh:
+            entry = self._new_scene(mesh, style)
+        self._set_lighting(entry, lighting or Lighting.default(style))
+        return entry
+
+    def _new_scene(self, mesh, style: str) -> _Scene:
+        key = (id(mesh), style)
         if len(self._scenes) > 8:
             self._scenes.clear()
         pyrender = _pyrender()
@@ -160,16 +281,39 @@ class Renderer:
                     prim.material.doubleSided = True
         else:
             raise ValueError(f"unknown render style {style!r} (grey or color)")
-        ambient = (0.25, 0.25, 0.25) if style == "grey" else (0.4, 0.4, 0.4)
-        scene = pyrender.Scene(bg_color=(0.0, 0.0, 0.0, 0.0), ambient_light=ambient)
+        lighting = Lighting.default(style)
+        scene = pyrender.Scene(bg_color=(0.0, 0.0, 0.0, 0.0), ambient_light=lighting.ambient)
         mesh_node = scene.add(pm)
         cam_node = scene.add(pyrender.IntrinsicsCamera(1.0, 1.0, 0.5, 0.5, znear=0.01, zfar=100.0))
-        lights = [
-            scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.6)),  # headlight
-            scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=1.0)),  # from above-left
+        camera_lights = [
+            scene.add(pyrender.DirectionalLight(color=light.color, intensity=light.intensity))
+            for light in (lighting.headlight, lighting.side_light)
         ]
-        self._scenes[key] = (mesh, scene, mesh_node, cam_node, lights)
-        return self._scenes[key][1:]
+        materials = [(prim.material, prim.material.roughnessFactor, prim.material.metallicFactor)
+                     for prim in pm.primitives if prim.material is not None]
+        self._scenes[key] = _Scene(mesh, scene, mesh_node, cam_node, camera_lights, lighting, materials)
+        return self._scenes[key]
+
+    def _set_lighting(self, entry: _Scene, lighting: Lighting) -> None:
+        if lighting == entry.lighting:
+            return
+        pyrender = _pyrender()
+        scene = entry.scene
+        for node, light in zip(entry.camera_lights, (lighting.headlight, lighting.side_light)):
+            node.light.intensity = light.intensity
+            node.light.color = light.color
+        scene.ambient_light = lighting.ambient
+        for node in entry.object_light_nodes:
+            scene.remove_node(node)
+        entry.object_light_nodes = [
+            scene.add(pyrender.DirectionalLight(color=light.color, intensity=light.intensity),
+                      pose=_light_pose(light.from_obj))
+            for light in lighting.object_lights
+        ]
+        for material, roughness, metallic in entry.materials:
+            material.roughnessFactor = roughness if lighting.roughness is None else lighting.roughness
+            material.metallicFactor = metallic if lighting.metallic is None else lighting.metallic
+        entry.lighting = lighting
 
     def render(
         self,
@@ -179,10 +323,14 @@ class Renderer:
         intrinsics: Intrinsics,
         style: str = "grey",
         depth_only: bool = False,
+        lighting: Lighting | None = None,
     ) -> RenderResult:
-        """Render the ``norm`` mesh at a pose (OpenCV camera, norm units) with given intrinsics."""
+        """Render the ``norm`` mesh at a pose (OpenCV camera, norm units) with given intrinsics.
+
+        ``lighting``: the lights and material of this render (None: :meth:`Lighting.default` of the style)."""
         pyrender = _pyrender()
-        scene, _, cam_node, lights = self._scene(mesh, style)
+        entry = self._scene(mesh, style, lighting)
+        scene, cam_node, lights = entry.scene, entry.cam_node, entry.camera_lights
         cam_node.camera.fx, cam_node.camera.fy = intrinsics.fx, intrinsics.fy
         cam_node.camera.cx, cam_node.camera.cy = intrinsics.cx, intrinsics.cy
         # object pose in an OpenGL camera; the camera pose in the world (= object) frame is its inverse
@@ -193,7 +341,7 @@ class Renderer:
         scene.set_pose(cam_node, cam_pose)
         scene.set_pose(lights[0], cam_pose)
         up_left = cam_pose.copy()
-        tilt = _rot_x(math.radians(40.0)) @ _rot_y(math.radians(-35.0))
+        tilt = angle_to_rotation_x(40.0) @ angle_to_rotation_y(-35.0)
         up_left[:3, :3] = cam_pose[:3, :3] @ tilt
         scene.set_pose(lights[1], up_left)
         gl = self._context(intrinsics.width, intrinsics.height)
@@ -334,13 +482,3 @@ def shade_depth(depth: np.ndarray, intr: Intrinsics, ambient: float = 0.25, ligh
     grey[~mask] = 0
     out[y0:y1, x0:x1] = grey[..., None]
     return out
-
-
-def _rot_x(t):
-    c, s = math.cos(t), math.sin(t)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-
-
-def _rot_y(t):
-    c, s = math.cos(t), math.sin(t)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])

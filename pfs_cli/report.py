@@ -52,14 +52,20 @@ def jsonable(x):
 # --- report.json and report.md -------------------------------------------------------------------
 
 
-def write_report(out_dir, summary: dict, records: dict[str, list[dict]]) -> dict:
-    """report.json (summary + every instance of every method) and report.md; returns {kind: path}."""
+def write_report(out_dir, doc: dict, markdown: str) -> dict:
+    """Write ``out_dir``/report.json (``doc`` through :func:`jsonable`: NaN -> null) and report.md
+    (``markdown``), each atomically; returns {"report_json": path, "report_md": path}. Used by every
+    evaluation (BOP: :func:`bop_report_doc` + :func:`markdown_report`; the synthetic test set)."""
     out = Path(out_dir)
-    names = list(records)
-    doc = {"summary": summary, "instances": records[names[0]], "baselines": {n: records[n] for n in names[1:]}}
     write_text_atomic(out / REPORT_JSON, json.dumps(jsonable(doc), indent=1, allow_nan=False) + "\n")
-    write_text_atomic(out / REPORT_MD, markdown_report(summary))
+    write_text_atomic(out / REPORT_MD, markdown)
     return {"report_json": str(out / REPORT_JSON), "report_md": str(out / REPORT_MD)}
+
+
+def bop_report_doc(summary: dict, records: dict[str, list[dict]]) -> dict:
+    """The BOP report.json: the summary + every instance of every method (the first is the one evaluated)."""
+    names = list(records)
+    return {"summary": summary, "instances": records[names[0]], "baselines": {n: records[n] for n in names[1:]}}
 
 
 def _fmt(v, digits: int = 1) -> str:

@@ -137,7 +137,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     from pfs_cli.pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
 
     from .data.cache import load_cache_config
-    from .data.dataset import select_views
+    from .views import select_views
     from .refine import ALTERNATIVES_CONSIDERED, Refiner, can_refine
 
     tdir = Path(testset_dir)
@@ -272,15 +272,14 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
                      "err_deg": float(errs[i])} for i in range(n)],
     }
     if out_dir is not None:
-        write_report(report, out_dir)
+        from .report import write_report
+
+        write_report(out_dir, report, synthetic_report_markdown(report))
     return report
 
 
-def write_report(report: dict, out_dir: str | os.PathLike) -> tuple[Path, Path]:
-    from .atomic import write_text_atomic
-
-    out = Path(out_dir)
-    write_text_atomic(out / "report.json", json.dumps(report, indent=1))
+def synthetic_report_markdown(report: dict) -> str:
+    """report.md of a synthetic test-set evaluation: Acc_pi/6 and MedErr per category."""
     lines = [
         "# Synthetic novel-object test set",
         "",
@@ -296,5 +295,4 @@ def write_report(report: dict, out_dir: str | os.PathLike) -> tuple[Path, Path]:
     m, o = report["mean_over_categories"], report["overall"]
     lines.append(f"| **mean over categories** | | **{m['acc_pi6']:.1f}** | **{m['median_err_deg']:.1f}** |")
     lines.append(f"| all samples | {o['n']} | {o['acc_pi6']:.1f} | {o['median_err_deg']:.1f} |")
-    write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
-    return out / "report.json", out / "report.md"
+    return "\n".join(lines) + "\n"

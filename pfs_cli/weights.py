@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import contextlib
 import datetime as _dt
-import hashlib
 import json
 import os
 import pickle
@@ -33,6 +32,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from pfs_cli.atomic import file_sha256
 from pfs_cli.errors import PfsError
 from pfs_cli.model.posenet import ModelConfig, PoseNet
 from pfs_cli.model.encoders import MatchComparator
@@ -82,15 +82,6 @@ class LoadedWeights:
 
 
 # -- files -------------------------------------------------------------------------------------
-
-def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
-    """Hex sha256 of a file's bytes."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(chunk), b""):
-            h.update(block)
-    return h.hexdigest()
-
 
 def manifest_path(weights_path: str | os.PathLike) -> Path:
     """``<dir>/<stem>.json`` beside ``<dir>/<stem>.pt``."""

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,20 +28,11 @@ import numpy as np
 
 
 from pfs_cli.camera import Intrinsics, bbox_center, egocentric_to_allocentric, mask_to_bbox, ray_direction
-from pfs_cli.pose import Viewpoint, random_rotation, rotation_to_viewpoint
+from pfs_cli.pose import Viewpoint, axis_angle_to_rotation, random_rotation, rotation_to_viewpoint
 
 OBJ_ASYM = 1
 OBJ_SYM = 2
 ROT_Z_180 = np.diag([-1.0, -1.0, 1.0])
-
-
-def rot_axis_angle(axis, angle_deg: float) -> np.ndarray:
-    """Rotation by ``angle_deg`` about ``axis`` (Rodrigues)."""
-    k = np.asarray(axis, dtype=np.float64)
-    k = k / np.linalg.norm(k)
-    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    a = math.radians(angle_deg)
-    return np.eye(3) + math.sin(a) * Kx + (1 - math.cos(a)) * (Kx @ Kx)
 
 
 def _boxes_mesh(parts):
@@ -301,7 +291,7 @@ class OraclePredictor:
             if self.R_obj_offset is not None:
                 R = R @ _value(self.R_obj_offset, inst)
             if embedding["obj_id"] != inst.obj_id:
-                R = rot_axis_angle([1, 0, 0], self.wrong_shape_deg) @ R
+                R = axis_angle_to_rotation([1, 0, 0], self.wrong_shape_deg) @ R
             t = None if self.no_translation else inst.t_obj2cam + (0 if self.t_offset is None else _value(self.t_offset, inst))
             vp = None
             if intr is not None:

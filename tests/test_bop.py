@@ -12,12 +12,13 @@ import numpy as np
 import pytest
 
 try:
-    from bop_fixture import OBJ_ASYM, OBJ_SYM, ROT_Z_180, ConstantPredictor, OraclePredictor, make_tiny_bop, rot_axis_angle
+    from bop_fixture import OBJ_ASYM, OBJ_SYM, ROT_Z_180, ConstantPredictor, OraclePredictor, make_tiny_bop
 except ImportError:  # tests/ imported as a package
-    from tests.bop_fixture import OBJ_ASYM, OBJ_SYM, ROT_Z_180, ConstantPredictor, OraclePredictor, make_tiny_bop, rot_axis_angle
+    from tests.bop_fixture import OBJ_ASYM, OBJ_SYM, ROT_Z_180, ConstantPredictor, OraclePredictor, make_tiny_bop
 
 from pfs_cli.bop import BopError, load_bop_dataset, read_box_file, run_bop_eval
 from pfs_cli.errors import PfsError
+from pfs_cli.pose import axis_angle_to_rotation
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -147,8 +148,8 @@ def test_rotation_offset_gives_that_error_and_acc_counts(tiny):
     # 20 deg for obj 1 (about the camera's (1, 1, 0) axis), 40 deg for obj 2 (about an object axis)
     p = OraclePredictor(
         tiny.root,
-        R_cam_offset=lambda i: rot_axis_angle([1, 1, 0], 20.0) if i.obj_id == OBJ_ASYM else np.eye(3),
-        R_obj_offset=lambda i: rot_axis_angle([0.3, -1, 0.5], 40.0) if i.obj_id == OBJ_SYM else np.eye(3),
+        R_cam_offset=lambda i: axis_angle_to_rotation([1, 1, 0], 20.0) if i.obj_id == OBJ_ASYM else np.eye(3),
+        R_obj_offset=lambda i: axis_angle_to_rotation([0.3, -1, 0.5], 40.0) if i.obj_id == OBJ_SYM else np.eye(3),
     )
     s = run_bop_eval(tiny.root, p)
     po = s["per_object"]
@@ -161,7 +162,7 @@ def test_rotation_offset_gives_that_error_and_acc_counts(tiny):
 
 def test_symmetric_object_uses_the_minimum_over_its_symmetries(tiny, tmp_path):
     # both objects predicted turned by the symmetry (180 deg about model Z), then 20 deg about model X
-    off = ROT_Z_180 @ rot_axis_angle([1, 0, 0], 20.0)
+    off = ROT_Z_180 @ axis_angle_to_rotation([1, 0, 0], 20.0)
     s = run_bop_eval(tiny.root, OraclePredictor(tiny.root, R_obj_offset=off), out_dir=tmp_path)
     recs = load_report(tmp_path)["instances"]
     for r in recs:
@@ -324,5 +325,5 @@ def test_continuous_symmetry_is_sampled(broken):
     ds = load_bop_dataset(broken, objects=[OBJ_SYM])
     obj = ds.objects[OBJ_SYM]
     assert obj.symmetric and obj.n_continuous_symmetries == 1 and len(obj.symmetries) == 71  # 5 deg steps
-    s = run_bop_eval(broken, OraclePredictor(broken, R_obj_offset=rot_axis_angle([0, 0, 1], 37.0)), objects=[OBJ_SYM])
+    s = run_bop_eval(broken, OraclePredictor(broken, R_obj_offset=axis_angle_to_rotation([0, 0, 1], 37.0)), objects=[OBJ_SYM])
     assert s["median_err_deg"] == pytest.approx(2.0, abs=1e-4)  # 37 deg is 2 deg from the sample at 35

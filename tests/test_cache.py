@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 import signal
 import subprocess
@@ -21,15 +20,15 @@ from pfs_cli.data.corpora import Manifest, MeshEntry, write_manifest
 from pfs_cli.data.dataset import (
     AugmentConfig,
     SampleDataset,
+    augment_shape_points,
     cache_items,
     rotate_about_centre,
-    select_views,
     transform_label,
-    transform_points,
 )
 from pfs_cli.mesh import load_mesh
 from pfs_cli.model import ModelConfig
-from pfs_cli.pose import Viewpoint, rot_z, viewpoint_to_rotation
+from pfs_cli.pose import Viewpoint, angle_to_rotation_z, viewpoint_to_rotation
+from pfs_cli.views import select_views
 
 STEP = 15.0  # a coarse grid keeps the test fast; the geometry is the same at 5 deg
 CFG = CacheConfig(view_size_px=48, view_az_step_deg=STEP, n_queries=3, query_render_px=96, n_points=512)
@@ -41,7 +40,7 @@ def _rotated(mesh, angle_deg: float, mirror: bool = False):
     """The norm mesh turned about +Z (and mirrored x -> -x), WITHOUT re-normalising."""
     tm = mesh.trimesh.copy()
     T = np.eye(4)
-    T[:3, :3] = rot_z(math.radians(angle_deg))
+    T[:3, :3] = angle_to_rotation_z(angle_deg)
     tm.apply_transform(T)
     if mirror:
         tm.apply_transform(np.diag([-1.0, 1.0, 1.0, 1.0]))
@@ -61,7 +60,7 @@ def grid(renderer, asym_mesh):
 
 
 def _fresh_views(renderer, mesh):
-    renderer._scenes.clear()  # render.py keys scenes by id(mesh): a freed mesh's id can be reused
+    renderer.forget()  # render.py keys scenes by id(mesh): a freed mesh's id can be reused
     v, _ = renderer.render_views(mesh, CFG.view_size_px, elevations_deg=(0.0, 30.0),
                                  azimuths_deg=(0.0, 60.0, 120.0, 180.0, 240.0, 300.0), style="grey")
     return v[..., 0]
@@ -93,7 +92,7 @@ def test_flipped_views_equal_renders_of_the_mirrored_mesh(renderer, asym_mesh, g
 
 
 def _query(renderer, mesh, vp, d=3.0, size=160, fill=0.6):
-    renderer._scenes.clear()  # see _fresh_views
+    renderer.forget()  # see _fresh_views
     intr = query_intrinsics(size, d, fill)
     return renderer.render(mesh, viewpoint_to_rotation(vp), np.array([0, 0, d]), intr, style="grey").mask
 
@@ -124,7 +123,7 @@ def test_labels_of_shift_flip_and_rotation_reproduce_the_query(renderer, asym_me
 
 def test_transformed_points_follow_the_mesh():
     p = np.random.default_rng(0).normal(size=(10, 3)).astype(np.float32)
-    q = transform_points(p, 90.0, flip=True)
+    q = augment_shape_points(p, 90.0, flip=True)
     np.testing.assert_allclose(q, np.stack([p[:, 1], p[:, 0], p[:, 2]], 1), atol=1e-5)  # Rz(90): x->y; then -x
 
 
@@ -265,7 +264,7 @@ def test_rerender_views_adds_elevations_and_keeps_the_queries(tmp_path, renderer
         if k.startswith("q") or k == "points":
             np.testing.assert_array_equal(after[k], v)
     mesh = load_mesh(json.loads(Path(man).read_text())["entries"][0]["path"], up="z")
-    renderer._scenes.clear()
+    renderer.forget()
     fresh, _ = renderer.render_views(mesh, 48, elevations_deg=(60.0,), azimuths_deg=(0.0, 90.0), style="grey")
     assert np.abs(after["views"][3, [0, 6]].astype(int) - fresh[..., 0].astype(int)).max() <= 1
     assert json.loads((cache / "cache.json").read_text())["config"]["view_elevations_deg"] == [-30, 0, 30, 60]

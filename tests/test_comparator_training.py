@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from cli_helpers import pfs
 
-from pfs_cli.comparator_training import (PERTURBATIONS_DEG, RENDERS_PER_TUPLE, ComparatorConfig, make_tuples,
-                                         tuple_rotations)
 from pfs_cli.pose import geodesic_error_deg
+from pfs_cli.train.comparator import (PERTURBATIONS_DEG, RENDERS_PER_TUPLE, ComparatorConfig, make_tuples,
+                                     tuple_rotations)
 
 
 @pytest.fixture(scope="module")

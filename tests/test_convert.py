@@ -19,8 +19,9 @@ import torch
 import torch.nn.functional as F
 from typer.testing import CliRunner
 
+from pfs_cli.atomic import file_sha256
 from pfs_cli.model import decode_viewpoints
-from pfs_cli.weights import WeightsError, file_sha256, load_weights, read_manifest
+from pfs_cli.weights import WeightsError, load_weights, read_manifest
 from weights_tools.cli import app
 from weights_tools.convert import ConvertError, convert_original, infer_original_config, read_original_checkpoint
 

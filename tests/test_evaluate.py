@@ -9,15 +9,11 @@ import numpy as np
 import pytest
 
 from pfs_cli import evaluate as ev
+from pfs_cli.pose import angle_to_rotation_x, angle_to_rotation_y, angle_to_rotation_z
 
 
 def rot(axis: str, deg: float) -> np.ndarray:
-    c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
-    return {
-        "x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
-        "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
-        "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]),
-    }[axis]
+    return {"x": angle_to_rotation_x, "y": angle_to_rotation_y, "z": angle_to_rotation_z}[axis](deg)
 
 
 RZ180 = np.diag([-1.0, -1.0, 1.0])

@@ -10,12 +10,19 @@ from pfs_cli.pose import (
     ANGLE_NAMES,
     Viewpoint,
     angle_to_bin,
+    angle_to_rotation_x,
+    angle_to_rotation_y,
+    angle_to_rotation_z,
+    axis_angle_to_rotation,
     bin_to_angle,
     camera_direction,
     geodesic_error_deg,
     n_bins,
     project_to_so3,
+    quaternion_to_rotation,
+    random_rotation,
     rotation_to_viewpoint,
+    vectors_to_rotation,
     viewpoint_to_rotation,
 )
 
@@ -119,3 +126,68 @@ def test_bin_counts_and_edges():
     assert angle_to_bin("elevation", 90.0) == (11, 1.0)  # the top edge stays in the last bin
     assert angle_to_bin("inplane", -180.0) == (0, -1.0)
     assert bin_to_angle("inplane", 23, 1.0) == pytest.approx(-180.0)  # wraps to the range
+
+
+# --- rotation builders ---------------------------------------------------------------------------
+
+AXIS_BUILDERS = {0: angle_to_rotation_x, 1: angle_to_rotation_y, 2: angle_to_rotation_z}
+
+
+def _is_rotation(R):
+    return R.shape == (3, 3) and np.allclose(R @ R.T, np.eye(3), atol=1e-12) and np.linalg.det(R) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_convention_axis_builders_are_right_handed_in_degrees(axis):
+    # +90 deg turns the next axis onto the one after it (x -> y about z, y -> z about x, z -> x about y)
+    e = np.eye(3)
+    R = AXIS_BUILDERS[axis](90.0)
+    np.testing.assert_allclose(R @ e[(axis + 1) % 3], e[(axis + 2) % 3], atol=1e-15)
+    np.testing.assert_allclose(R @ e[axis], e[axis])
+    # counter-examples: not radians, not left-handed
+    assert not np.allclose(R @ e[(axis + 1) % 3], -e[(axis + 2) % 3], atol=1e-6)
+    assert not np.allclose(AXIS_BUILDERS[axis](1.0), AXIS_BUILDERS[axis](math.degrees(1.0)))
+    for deg in (-170.0, -33.0, 0.0, 12.5, 90.0, 180.0, 725.0):
+        R = AXIS_BUILDERS[axis](deg)
+        assert _is_rotation(R)
+        np.testing.assert_allclose(R, axis_angle_to_rotation(e[axis], deg), atol=1e-15)
+        np.testing.assert_allclose(R.T, AXIS_BUILDERS[axis](-deg), atol=0)
+
+
+def test_axis_angle_to_rotation_any_axis_length():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        axis, deg = rng.normal(size=3), rng.uniform(-180, 180)
+        R = axis_angle_to_rotation(axis, deg)
+        assert _is_rotation(R)
+        np.testing.assert_allclose(R @ axis, axis, atol=1e-12)  # the axis stays
+        assert geodesic_error_deg(np.eye(3), R) == pytest.approx(abs(deg), abs=1e-6)
+        np.testing.assert_allclose(axis_angle_to_rotation(7.5 * axis, deg), R, atol=1e-15)
+    for bad in ([0, 0, 0], [np.nan, 1, 0]):
+        with pytest.raises(ValueError):
+            axis_angle_to_rotation(bad, 10.0)
+
+
+def test_vectors_to_rotation_takes_one_direction_onto_the_other():
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        a, b = rng.normal(size=3), rng.normal(size=3)
+        R = vectors_to_rotation(a, b)
+        assert _is_rotation(R)
+        np.testing.assert_allclose(R @ (a / np.linalg.norm(a)), b / np.linalg.norm(b), atol=1e-12)
+        np.testing.assert_allclose(R @ np.cross(a, b), np.cross(a, b), atol=1e-12)  # the smallest: about a x b
+    np.testing.assert_array_equal(vectors_to_rotation([0, 0, 2.0], [0, 0, 1.0]), np.eye(3))
+    for a in ([0, 0, 1.0], [1.0, 2.0, -0.5]):  # opposite directions: a half turn
+        R = vectors_to_rotation(a, -3.0 * np.asarray(a))
+        assert _is_rotation(R)
+        np.testing.assert_allclose(R @ np.asarray(a), -np.asarray(a), atol=1e-12)
+
+
+def test_quaternion_to_rotation_is_scalar_first():
+    s = math.sqrt(0.5)
+    np.testing.assert_allclose(quaternion_to_rotation([s, 0, 0, s]), angle_to_rotation_z(90.0), atol=1e-15)
+    np.testing.assert_allclose(quaternion_to_rotation([2.0, 0, 0, 0]), np.eye(3))  # normalised
+    # counter-example: the quarter turn written (x, y, z, w) = (0, 0, s, s), read scalar-first, is a half turn
+    assert not np.allclose(quaternion_to_rotation([0, 0, s, s]), angle_to_rotation_z(90.0))
+    R = random_rotation(np.random.default_rng(5))
+    assert _is_rotation(R)

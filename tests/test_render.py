@@ -14,7 +14,7 @@ from pfs_cli.camera import (
     translation_on_ray,
 )
 from pfs_cli.mesh import load_mesh
-from pfs_cli.pose import Viewpoint, viewpoint_to_rotation
+from pfs_cli.pose import Viewpoint, angle_to_rotation_z, viewpoint_to_rotation
 from pfs_cli.render import VIEW_DISTANCE, gl_platform
 
 K = Intrinsics(520.0, 515.0, 330.0, 235.0, 640, 480)
@@ -84,8 +84,9 @@ def test_views_are_rotated_renders_of_the_mesh(renderer, horse_path):
     a = 60.0
     res_a = renderer.render_viewpoint(mesh, Viewpoint(a, 0, 0), 96, distance=VIEW_DISTANCE)
     turned = load_mesh(horse_path)
-    c, s = np.cos(np.radians(-a)), np.sin(np.radians(-a))
-    turned.trimesh.apply_transform(np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]))
+    T = np.eye(4)
+    T[:3, :3] = angle_to_rotation_z(-a)
+    turned.trimesh.apply_transform(T)
     res_0 = renderer.render_viewpoint(turned, Viewpoint(0, 0, 0), 96, distance=VIEW_DISTANCE)
     assert iou(res_a.mask, res_0.mask) > 0.97
 
@@ -114,3 +115,26 @@ def test_osmesa_fallback_renders_the_same_views(tmp_path, renderer, horse_path):
     views, _ = renderer.render_views(load_mesh(horse_path), 192, elevations_deg=[0.0], azimuths_deg=[0.0, 90.0])
     for view, png in zip(views, sorted(tmp_path.glob("*.png"))):
         assert iou(np.asarray(Image.open(png)).max(axis=2) > 0, view.max(axis=2) > 0) > 0.95
+
+
+def test_lighting_applies_to_one_render_only(renderer, horse_path):
+    """``render(..., lighting=)`` changes the lights and material of that render; the next render without
+    it is the default one again, pixel for pixel."""
+    from pfs_cli.render import Light, Lighting
+
+    mesh = load_mesh(horse_path)
+    R, t, intr = viewpoint_to_rotation(Viewpoint(40, 15, 0)), np.array([0.0, 0.0, 3.0]), Intrinsics.from_fov(96, 96, 40.0)
+    plain = renderer.render(mesh, R, t, intr, style="color").color
+    default = Lighting.default("color")
+    assert np.array_equal(renderer.render(mesh, R, t, intr, style="color", lighting=default).color, plain)
+    dark = Lighting((0.05,) * 3, Light(0.2), Light(0.0))
+    assert renderer.render(mesh, R, t, intr, style="color", lighting=dark).color.mean() < 0.6 * plain.mean()
+    lamp = Lighting((0.05,) * 3, Light(0.2), Light(0.0), object_lights=(Light(4.0, (1.0, 0.9, 0.8), from_obj=(0, 0, 1)),),
+                    roughness=0.3, metallic=0.2)
+    lit = renderer.render(mesh, R, t, intr, style="color", lighting=lamp).color
+    assert np.abs(lit.astype(int) - plain).mean() > 0.1 * plain.mean()
+    assert np.array_equal(renderer.render(mesh, R, t, intr, style="color").color, plain)
+    renderer.forget(mesh)
+    assert np.array_equal(renderer.render(mesh, R, t, intr, style="color").color, plain)  # a fresh scene
+    with pytest.raises(ValueError):
+        Lighting((0.5,) * 3, Light(1.0), Light(1.0), object_lights=(Light(1.0),))  # an object light needs from_obj

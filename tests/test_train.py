@@ -142,6 +142,16 @@ def test_bad_cache_is_one_clear_error(tmp_path):
         train(TrainConfig(cache_dir=str(tmp_path / "nothing"), manifests=["x.json"], run_dir=str(tmp_path / "r")))
 
 
+def test_cache_and_run_folders_must_be_set(tmp_path):
+    """They have no default (a path of one machine): an empty one is one TrainError line naming it."""
+    assert TrainConfig().cache_dir == "" and TrainConfig().run_dir == ""
+    with pytest.raises(TrainError, match=r"^set cache_dir .* and run_dir .*cache_dir=PATH run_dir=PATH"):
+        train(TrainConfig(manifests=["x.json"]))
+    with pytest.raises(TrainError, match=r"^set run_dir \(a folder") as e:
+        train(TrainConfig(cache_dir=str(tmp_path), manifests=["x.json"]))
+    assert "\n" not in str(e.value) and not (tmp_path / "config.json").exists()
+
+
 def test_synthetic_testset_and_report(tmp_path):
     from pfs_cli.data.procedural import write_shape
     from pfs_cli.model import ModelConfig, PoseNet
@@ -193,14 +203,6 @@ def test_training_with_full_augmentation_lowers_the_loss(tiny_cache, tmp_path):
     assert last < 0.9 * first, (first, last)
 
 
-def test_nearest_view_index_picks_the_closest_camera():
-    from pfs_cli.model import PAPER_VIEW_AZIMUTHS_DEG as AZ, PAPER_VIEW_ELEVATIONS_DEG as EL
-    from pfs_cli.train import nearest_view_index
-
-    angles = np.array([[0, 0, 0], [55, 5, 10], [185, 28, -5], [340, 40, 0], [299, -10, 90]], np.float32)
-    assert nearest_view_index(angles, AZ, EL).tolist() == [0, 1, 9, 6, 5]
-
-
 def test_match_fusion_with_the_auxiliary_view_loss_trains(tiny_cache, tmp_path):
     """fusion 'match' exposes the query-view similarities; the nearest-view loss is added and falls."""
     cfg = _cfg(tiny_cache, tmp_path / "run", fusion="match", aux_match_weight=1.0, steps=30,
@@ -217,20 +219,6 @@ def test_match_fusion_with_the_auxiliary_view_loss_trains(tiny_cache, tmp_path):
         with torch.no_grad():
             out = m(torch.rand(2, 3, 64, 64), shape=torch.rand(2, 12, 3, 32, 32))
         assert ("match_logits" in out) == has and (not has or out["match_logits"].shape == (2, 12))
-
-
-def test_view_targets_soft_and_one_hot():
-    from pfs_cli.model import PAPER_VIEW_AZIMUTHS_DEG as AZ, PAPER_VIEW_ELEVATIONS_DEG as EL
-    from pfs_cli.train import nearest_view_index, view_targets
-
-    angles = np.array([[0, 0, 0], [30, 0, 0], [0, 15, 0], [185, 28, -5]], np.float32)
-    hard = view_targets(angles, AZ, EL, 0.0)
-    assert np.allclose(hard.sum(1), 1) and hard.argmax(1).tolist() == nearest_view_index(angles, AZ, EL).tolist()
-    soft = view_targets(angles, AZ, EL, 20.0)
-    assert np.allclose(soft.sum(1), 1) and soft[0].argmax() == 0 and soft[0, 0] > 0.7
-    # half-way between two views (azimuth 0 and 60 at elevation 0; elevation 0 and 30 at azimuth 0): an even split
-    assert abs(soft[1, 0] - soft[1, 1]) < 1e-6 and soft[1, 0] > 0.3 and soft[1].argmax() in (0, 1)
-    assert abs(soft[2, 0] - soft[2, 6]) < 1e-6 and soft[2, 0] > 0.3
 
 
 def test_match_stage_then_pose_stage_from_it(tiny_cache, tmp_path):

@@ -16,6 +16,7 @@ import torch
 from typer.testing import CliRunner
 
 from pfs_cli import weights as W
+from pfs_cli.atomic import file_sha256
 from pfs_cli.model import ModelConfig, PoseNet
 from pfs_cli.pose import CONVENTION_ID
 from weights_tools.cli import app
@@ -60,7 +61,7 @@ def test_save_load_round_trip_identical_outputs(tmp_path):
         assert torch.equal(a[k], b[k]), k
     manifest = json.loads(mp.read_text())
     assert manifest["format"] == "pfs-weights" and manifest["format_version"] == W.FORMAT_VERSION
-    assert manifest["sha256"] == W.file_sha256(tmp_path / "m.pt") and manifest["weights_file"] == "m.pt"
+    assert manifest["sha256"] == file_sha256(tmp_path / "m.pt") and manifest["weights_file"] == "m.pt"
     assert manifest["convention_id"] == CONVENTION_ID and manifest["metrics"] == {"acc_pi6": 0.5}
     assert manifest["n_parameters"] == sum(p.numel() for p in model.parameters())
     assert loaded.id.as_dict() == {"name": "round-trip", "sha256": manifest["sha256"]}
@@ -187,7 +188,7 @@ def test_random_bytes_and_plain_pickles_are_named_for_what_they_are(tiny_weights
     def with_manifest(name, data):
         p = tmp_path / name
         p.write_bytes(data)
-        W.manifest_path(p).write_text(json.dumps({**manifest, "weights_file": p.name, "sha256": W.file_sha256(p),
+        W.manifest_path(p).write_text(json.dumps({**manifest, "weights_file": p.name, "sha256": file_sha256(p),
                                                   "size_bytes": len(data)}))
         return p
 
@@ -244,13 +245,13 @@ def test_registry_resolves_shipped_names_and_paths(tmp_path, monkeypatch):
 @pytest.mark.parametrize("name", W.list_shipped_weights() or [pytest.param(None, marks=pytest.mark.skip("no shipped weights yet"))])
 def test_shipped_weights_hash_and_strict_load(name):
     loaded = W.load_weights(name)
-    assert loaded.id.sha256 == W.file_sha256(loaded.path)
+    assert loaded.id.sha256 == file_sha256(loaded.path)
     assert loaded.path.stat().st_size <= 50e6  # issue 6: the package's default weights stay <= 50 MB
     assert all(p.dtype == torch.float32 for p in loaded.model.parameters())
     if name == W.DEFAULT_WEIGHTS_NAME:  # the refinement's comparator ships beside it (session 11)
         assert loaded.comparator is not None and not loaded.comparator.training
         entry = loaded.manifest["refine_comparator"]
-        assert entry["sha256"] == W.file_sha256(loaded.path.parent / entry["file"])
+        assert entry["sha256"] == file_sha256(loaded.path.parent / entry["file"])
         assert loaded.path.stat().st_size + entry["size_bytes"] <= 50e6
 
 
@@ -264,7 +265,7 @@ def test_fp16_storage_halves_the_file_and_loads_as_float32(tiny_weights, tmp_pat
     half, full = W.load_weights(out), W.load_weights(path)
     m = json.loads(out.with_suffix(".json").read_text())
     assert m["storage_dtype"] == "float16" and m["name"] == "tiny-test" and half.config == cfg
-    assert m["provenance"]["fp16_from_sha256"] == W.file_sha256(path)
+    assert m["provenance"]["fp16_from_sha256"] == file_sha256(path)
     assert out.stat().st_size < 0.6 * path.stat().st_size
     assert all(v.dtype in (torch.float16, torch.int64) for v in torch.load(out, weights_only=True).values())
     assert all(p.dtype == torch.float32 for p in half.model.parameters())
@@ -292,7 +293,7 @@ def test_cli_verify_and_inspect(tiny_weights):
     path, _ = tiny_weights
     r = runner.invoke(app, ["verify", str(path)])
     assert r.exit_code == 0, r.output
-    assert "ok:" in r.stdout and W.file_sha256(path) in r.stdout
+    assert "ok:" in r.stdout and file_sha256(path) in r.stdout
     r = runner.invoke(app, ["inspect", str(path), "--json"])
     assert r.exit_code == 0, r.output
     info = json.loads(r.stdout)
@@ -360,7 +361,7 @@ def test_refinement_comparator_round_trip_and_refusals(tmp_path):
         assert torch.allclose(half.comparator(half.model.match_encoder, images), want, atol=5e-3)
     loaded = W.load_weights(path)
     entry = loaded.manifest["refine_comparator"]
-    assert loaded.manifest["sha256"] == net_sha and entry["sha256"] == W.file_sha256(cp)
+    assert loaded.manifest["sha256"] == net_sha and entry["sha256"] == file_sha256(cp)
     assert entry["first_block"] == 13 and entry["metrics"] == {"val_mean_top_angle": 1.0}
     with torch.no_grad():
         got = loaded.comparator(loaded.model.match_encoder, images)

@@ -19,13 +19,13 @@ from typing import Any
 
 from torch import Tensor
 
+from pfs_cli.atomic import file_sha256
 from pfs_cli.model.decode import blender_view_to_pfs_deg
 from pfs_cli.model.posenet import PAPER_VIEW_AZIMUTHS_DEG, PAPER_VIEW_ELEVATIONS_DEG, ModelConfig, PoseNet
 from pfs_cli.pose import ANGLE_NAMES, ANGLE_RANGES
 from pfs_cli.weights import (
     WeightsError,
     check_state_dict_matches,
-    file_sha256,
     load_tensor_file,
     save_weights,
 )

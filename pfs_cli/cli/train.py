@@ -65,7 +65,7 @@ def train_comparator_cmd(
     The result, RUN_DIR/weights/<name>.pt with its manifest and <name>.comparator.pt, is used with
     `pfs predict --weights RUN_DIR/weights/<name>.pt`. Run it again with the same options to resume.
     """
-    from ..comparator_training import ComparatorConfig, train_comparator
+    from ..train import ComparatorConfig, train_comparator
 
     cfg = ComparatorConfig(weights=weights, cache_dir=str(cache_dir), manifests=tuple(str(m) for m in manifest),
                            run_dir=str(run_dir), tuples=tuples, val_tuples=val_tuples, epochs=epochs,

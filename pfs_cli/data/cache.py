@@ -211,59 +211,40 @@ def appearance_variant(mesh, rng, split: str = "train"):
     return dataclasses.replace(mesh, trimesh=tm, has_color=True), kind
 
 
-def _randomise_lights(renderer, mesh, rng) -> None:
-    """Random light strengths / colours / an extra directional light for the colour scene of ``mesh``.
+def _randomise_lights(rng):
+    """Random lights of a colour query (a :class:`pfs_cli.render.Lighting`): random strengths and colours
+    of the renderer's two camera lights, a random ambient level and, 70% of the time, one more light
+    fixed in the object frame."""
+    from pfs_cli.render import Light, Lighting
 
-    Uses the renderer's per-mesh scene (``Renderer._scene``): render.py has no lighting option yet.
-    Its own two lights keep their camera-relative poses (render() sets them); we only change
-    their intensity and colour, the ambient level, and add one light fixed in the object frame.
-    """
-    import pyrender
-
-    scene, _, _, lights = renderer._scene(mesh, "color")
     warm = rng.uniform(-0.15, 0.15)
-    for light, scale in zip(lights, (rng.uniform(0.4, 2.2), rng.uniform(0.0, 2.0))):
-        light.light.intensity = float(scale)
-        light.light.color = np.clip(np.array([1.0 + warm, 1.0, 1.0 - warm]) * rng.uniform(0.85, 1.0, 3), 0, 1)
-    scene.ambient_light = np.full(3, rng.uniform(0.1, 0.6))
+    camera_lights = [Light(scale, np.clip(np.array([1.0 + warm, 1.0, 1.0 - warm]) * rng.uniform(0.85, 1.0, 3), 0, 1))
+                     for scale in (rng.uniform(0.4, 2.2), rng.uniform(0.0, 2.0))]
+    ambient = np.full(3, rng.uniform(0.1, 0.6))
+    object_lights = ()
     if rng.random() < 0.7:
         d = rng.normal(size=3)
         d[2] = abs(d[2]) + 0.3  # from above, mostly
-        scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=float(rng.uniform(0.5, 2.5))),
-                  pose=_light_pose(d))
+        object_lights = (Light(rng.uniform(0.5, 2.5), from_obj=d),)
+    return Lighting(ambient, *camera_lights, object_lights=object_lights)
 
 
-def _light_pose(direction: np.ndarray) -> np.ndarray:
-    """Pose of a pyrender directional light shining along ``-direction`` (OpenGL lights shine along -z)."""
-    z = direction / np.linalg.norm(direction)
-    x = np.cross([0.0, 0.0, 1.0], z)
-    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0.0, 0.0])
-    pose = np.eye(4)
-    pose[:3, :3] = np.stack([x, np.cross(z, x), z], axis=1)
-    return pose
+def _photo_lights(rng):
+    """Photo-like lights of a colour query (a :class:`pfs_cli.render.Lighting`): one strong key light from
+    above (object frame), a weak fill along the camera, little ambient light, and a glossier material, so
+    that the query has hard shading and specular highlights (a lab photo under one lamp) rather than the
+    even light of the views."""
+    from pfs_cli.render import Light, Lighting
 
-
-def _photo_lights(renderer, mesh, rng) -> None:
-    """Photo-like light for the colour scene of ``mesh``: one strong key light from above (object frame),
-    a weak fill along the camera, little ambient light, and a glossier material, so that the query has
-    hard shading and specular highlights (a lab photo under one lamp) rather than the even light of
-    the views."""
-    import pyrender
-
-    scene, mesh_node, _, lights = renderer._scene(mesh, "color")
-    lights[0].light.intensity = float(rng.uniform(0.2, 0.9))  # fill, along the camera
-    lights[1].light.intensity = 0.0
-    scene.ambient_light = np.full(3, rng.uniform(0.05, 0.25))
+    fill = Light(rng.uniform(0.2, 0.9))  # along the camera
+    ambient = np.full(3, rng.uniform(0.05, 0.25))
     d = rng.normal(size=3)
     d[2] = abs(d[2]) + 0.5  # from above: object frame z is up
     warm = rng.uniform(-0.1, 0.1)
     colour = np.clip(np.array([1.0 + warm, 1.0, 1.0 - warm]), 0, 1)
-    scene.add(pyrender.DirectionalLight(color=colour, intensity=float(rng.uniform(2.5, 5.0))), pose=_light_pose(d))
+    key = Light(rng.uniform(2.5, 5.0), colour, from_obj=d)
     roughness, metallic = float(rng.uniform(0.2, 0.6)), float(rng.uniform(0.0, 0.4))
-    for prim in mesh_node.mesh.primitives:
-        if prim.material is not None:
-            prim.material.roughnessFactor = roughness
-            prim.material.metallicFactor = metallic
+    return Lighting(ambient, fill, Light(0.0), object_lights=(key,), roughness=roughness, metallic=metallic)
 
 
 # --- one mesh -----------------------------------------------------------------------------------------
@@ -308,7 +289,7 @@ def render_mesh_samples(entry: dict, cfg: CacheConfig, renderer=None) -> dict[st
     mesh = load_mesh(entry["path"], up=entry["up"])
     # Renderer caches scenes by id(mesh); a freed mesh's id can be reused by the next mesh, which would
     # then be drawn with the old geometry. Start every mesh with an empty scene cache.
-    renderer._scenes.clear()
+    renderer.forget()
     out: dict[str, np.ndarray] = {"views": render_view_grid(renderer, mesh, cfg)}
     out["view_elevations_deg"] = np.asarray(cfg.view_elevations_deg, np.float32)
     out["view_azimuths_deg"] = cfg.grid_azimuths_deg.astype(np.float32)
@@ -326,24 +307,24 @@ def render_mesh_samples(entry: dict, cfg: CacheConfig, renderer=None) -> dict[st
         variant, kind = appearance_variant(mesh, rng, cfg.texture_split)
         # no draw when photo_light_prob is 0: caches built before it get the same queries
         if cfg.photo_light_prob > 0 and rng.random() < cfg.photo_light_prob:
-            _photo_lights(renderer, variant, rng)
+            lighting = _photo_lights(rng)
             kind += "+photo"
         else:
-            _randomise_lights(renderer, variant, rng)
-        col = renderer.render(variant, R, t, intr, style="color")
+            lighting = _randomise_lights(rng)
+        col = renderer.render(variant, R, t, intr, style="color", lighting=lighting)
         grey = renderer.render(mesh, R, t, intr, style="grey")
         out[f"q{j}_color"] = col.color
         out[f"q{j}_grey"] = grey.color[..., 0]
         out[f"q{j}_mask"] = grey.mask
         vps.append([vp.azimuth_deg, vp.elevation_deg, vp.inplane_deg])
         kinds.append(kind)
-        renderer._scenes.pop((id(variant), "color"), None)  # variants are single-use
+        renderer.forget(variant)  # variants are single-use
     out["q_viewpoints"] = np.asarray(vps, np.float32)
     out["points"] = mesh.sample_points(cfg.n_points, seed=int(rng.integers(1 << 31))).astype(np.float16)
     meta = {"id": entry["id"], "sha256": mesh.sha256, "up": entry["up"], "faces": int(len(mesh.faces)),
             "category": entry.get("category"), "appearance": kinds, "cache_config": cfg.digest()}
     out["meta"] = np.array(json.dumps(meta))
-    renderer._scenes.clear()
+    renderer.forget()
     return out
 
 
@@ -621,7 +602,7 @@ def rerender_view_grid(cache_dir: str | os.PathLike, manifests, view_elevations_
             mesh = load_mesh(entries[meta["id"]].path, up=meta["up"])
             if mesh.sha256 != meta["sha256"]:
                 raise CacheError(f"{path}: the mesh file of {meta['id']} changed since the cache was built")
-            renderer._scenes.clear()
+            renderer.forget()
             arrays["views"] = render_view_grid(renderer, mesh, cfg)
             arrays["view_elevations_deg"] = np.asarray(cfg.view_elevations_deg, np.float32)
             meta["cache_config"] = cfg.digest()

@@ -36,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pfs_cli.pose import ANGLE_NAMES, angle_to_bin, rot_z
+from pfs_cli.pose import ANGLE_NAMES, angle_to_bin, angle_to_rotation_z
+from pfs_cli.views import select_views
 
 
 @dataclass(frozen=True)
@@ -83,30 +84,6 @@ class AugmentConfig:
 # --- geometry of the augmentations (pure functions, tested) -----------------------------------------
 
 
-def select_views(grid: np.ndarray, grid_az_step_deg: float, grid_elevations_deg, layout_azimuths_deg,
-                 layout_elevations_deg, shift_steps: int = 0, flip: bool = False) -> np.ndarray:
-    """The model's views of the shape ``[S] Rz(shift_steps * step) M`` from M's grid.
-
-    ``grid``: ``(E, A, S, S[, 3])`` views of M (elevation-major, azimuth ``k * step``).
-    Returns ``(V, S, S[, 3])`` in the layout order (see module doc for the derivation).
-    """
-    n_az = grid.shape[1]
-    elevs = [float(e) for e in grid_elevations_deg]
-    out = []
-    for a, e in zip(layout_azimuths_deg, layout_elevations_deg):
-        try:
-            ei = elevs.index(float(e))
-        except ValueError:
-            raise ValueError(f"view elevation {e} is not in the cache's grid {elevs}") from None
-        src = (-float(a) if flip else float(a)) - shift_steps * grid_az_step_deg
-        k = src / grid_az_step_deg
-        if abs(k - round(k)) > 1e-6:
-            raise ValueError(f"view azimuth {a} is not on the cache's {grid_az_step_deg} deg grid")
-        v = grid[ei, int(round(k)) % n_az]
-        out.append(v[:, ::-1] if flip else v)
-    return np.ascontiguousarray(np.stack(out))
-
-
 def transform_label(angles_deg, shift_deg: float = 0.0, flip: bool = False, inplane_rot_deg: float = 0.0):
     """(azimuth, elevation, in-plane) of the query after shape shift, in-plane rotation and flip."""
     a, e, i = (float(x) for x in angles_deg)
@@ -118,9 +95,10 @@ def transform_label(angles_deg, shift_deg: float = 0.0, flip: bool = False, inpl
     return np.array([a, e, i], np.float64)
 
 
-def transform_points(points: np.ndarray, shift_deg: float = 0.0, flip: bool = False) -> np.ndarray:
-    """Points of M -> points of ``[S] Rz(shift) M`` ((N, 3), norm frame)."""
-    p = np.asarray(points, np.float32) @ rot_z(math.radians(shift_deg)).T.astype(np.float32)
+def augment_shape_points(points: np.ndarray, shift_deg: float = 0.0, flip: bool = False) -> np.ndarray:
+    """The shape augmentation of :func:`transform_label` on points: points of M -> points of
+    ``[S] Rz(shift) M`` ((N, 3) float32, norm frame; ``S`` mirrors x)."""
+    p = np.asarray(points, np.float32) @ angle_to_rotation_z(shift_deg).T.astype(np.float32)
     if flip:
         p = p * np.array([-1.0, 1.0, 1.0], np.float32)
     return p
@@ -399,7 +377,7 @@ class SampleDataset:
         elif self.mc.encoder == "pc":
             pts = z["points"].astype(np.float32)
             idx = rng.choice(len(pts), self.mc.n_points, replace=len(pts) < self.mc.n_points)
-            out["points"] = np.ascontiguousarray(transform_points(pts[idx], shift_deg, flip).T)
+            out["points"] = np.ascontiguousarray(augment_shape_points(pts[idx], shift_deg, flip).T)
         out["mesh_index"] = np.int64(p["item"])
         return out
 

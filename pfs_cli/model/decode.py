@@ -256,7 +256,7 @@ def untransform_outputs(outputs: dict[str, Tensor], shift_deg: float, flip: bool
     """Head outputs for a transformed input -> outputs for the original one.
 
     The transformed input is the query (mirrored if ``flip``) with the views of the shape
-    ``[S] Rz(shift) M`` (:func:`pfs_cli.data.dataset.select_views`), whose label is
+    ``[S] Rz(shift) M`` (:func:`pfs_cli.views.select_views`), whose label is
     ``transform_label(angles, shift, flip)``: azimuth ``+-(a + shift)``, in-plane ``+-i``. So a
     mirror reverses the azimuth and in-plane bins (``b -> n - 1 - b``, offsets negated) and the
     shift rolls the azimuth bins back by ``shift / bin size`` (a multiple of the bin size).

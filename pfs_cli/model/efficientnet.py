@@ -103,6 +103,11 @@ class EfficientNetLite0(nn.Module):
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
 
+    @property
+    def blocks(self) -> nn.Sequential:
+        """The MBConv blocks (held as ``_blocks``, the name of the ImageNet state dict's keys)."""
+        return self._blocks
+
     def forward_map(self, x: Tensor, n_blocks: int | None = None) -> Tensor:
         """[B, 3, H, W] -> feature map [B, C, H / s, W / s] after the last block (or after the first
         ``n_blocks`` blocks)."""

@@ -151,13 +151,13 @@ class MatchComparator(nn.Module):
         if not 1 <= first_block < MATCH_TRUNK_BLOCKS:
             raise ValueError(f"first_block must be in 1..{MATCH_TRUNK_BLOCKS - 1}, got {first_block}")
         self.first_block = int(first_block)
-        self.top = nn.Sequential(*list(EfficientNetLite0(n_blocks=MATCH_TRUNK_BLOCKS)._blocks)[first_block:])
+        self.top = nn.Sequential(*list(EfficientNetLite0(n_blocks=MATCH_TRUNK_BLOCKS).blocks)[first_block:])
 
     @classmethod
     def from_match_encoder(cls, encoder: SpatialMatchEncoder, first_block: int = 11) -> MatchComparator:
         """A comparator that starts as the encoder itself (copies of its blocks), for fine-tuning."""
         m = cls(first_block)
-        m.top.load_state_dict(nn.Sequential(*list(encoder.net._blocks)[first_block:]).state_dict())
+        m.top.load_state_dict(nn.Sequential(*list(encoder.net.blocks)[first_block:]).state_dict())
         return m
 
     def bottom(self, encoder: SpatialMatchEncoder, trunk_input: Tensor) -> Tensor:
