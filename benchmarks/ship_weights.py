@@ -32,7 +32,7 @@ def main(argv=None) -> int:
     ap.add_argument("--note", default="")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
-    from pfs_cli.atomic import file_sha256
+    from pfs_cli.io import file_sha256
 
     src_manifest = json.loads(a.weights.with_suffix(".json").read_text())
     sha = file_sha256(a.weights)

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import write_atomic
+from .io import write_atomic
 from .errors import PfsError
 from .mesh import UP_AXES, up_rotation
 

@@ -191,7 +191,7 @@ def to_tensor_layout(img, mean=None, std=None) -> np.ndarray:
 
 def save_image_atomic(img, path: str | os.PathLike) -> None:
     """Write a PIL image through a temporary file and rename, so no half-written file is left."""
-    from .atomic import write_atomic
+    from .io import write_atomic
 
     fmt = {".jpg": "JPEG", ".jpeg": "JPEG"}.get(Path(path).suffix.lower(), "PNG")
     write_atomic(path, lambda f: img.save(f, format=fmt), mode="wb")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import file_sha256
+from .io import file_sha256
 from .errors import PfsError
 
 UP_AXES = ("x", "y", "z", "-x", "-y", "-z")

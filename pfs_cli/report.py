@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .atomic import write_text_atomic
+from .io import write_text_atomic
 
 REPORT_JSON = "report.json"
 REPORT_MD = "report.md"

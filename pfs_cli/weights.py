@@ -32,7 +32,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from pfs_cli.atomic import file_sha256
+from pfs_cli.io import file_sha256
 from pfs_cli.errors import PfsError
 from pfs_cli.model.posenet import ModelConfig, PoseNet
 from pfs_cli.model.encoders import MatchComparator

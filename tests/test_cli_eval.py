@@ -37,7 +37,7 @@ def test_eval_bop_prints_the_documented_summary_and_writes_the_report(tmp_path, 
         assert {"acc_pi6", "median_err_deg", "add_01d"} <= set(per)
     # --baseline-weights and --random-shape add exactly these two (the dataset has 2 models: none skipped),
     # scored on the same instances, each with its own predictor's weights
-    from pfs_cli.atomic import file_sha256
+    from pfs_cli.io import file_sha256
 
     assert set(s["baselines"]) == {"baseline", "random_shape"} and s["notes"] == []
     assert s["weights"]["sha256"] == file_sha256(weights[0])

@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from typer.testing import CliRunner
 
-from pfs_cli.atomic import file_sha256
+from pfs_cli.io import file_sha256
 from pfs_cli.model import decode_viewpoints
 from pfs_cli.weights import WeightsError, load_weights, read_manifest
 from weights_tools.cli import app

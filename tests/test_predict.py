@@ -221,7 +221,7 @@ def test_wrong_weights_files_are_refused_with_one_line(tmp_path, weights, horse_
     shutil.copy(weights["pc"], wrong_arch)
     m2 = json.loads(weights["a"].with_suffix(".json").read_text())  # claims 'mv' for a 'pc' state dict
     m2["weights_file"] = "arch.pt"
-    from pfs_cli.atomic import file_sha256
+    from pfs_cli.io import file_sha256
 
     m2["sha256"] = file_sha256(wrong_arch)
     wrong_arch.with_suffix(".json").write_text(json.dumps(m2))

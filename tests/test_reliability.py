@@ -112,7 +112,7 @@ def test_unwritable_outputs_are_one_line_before_any_work(tmp_path, cmd):
 
 
 def test_full_disk_is_one_line_and_the_old_file_stays(tmp_path, monkeypatch):
-    import pfs_cli.atomic as atomic
+    import pfs_cli.io as pfs_io
 
     keep = tmp_path / "keep.json"
     keep.write_text('{"old": true}\n')
@@ -120,7 +120,7 @@ def test_full_disk_is_one_line_and_the_old_file_stays(tmp_path, monkeypatch):
     def no_space(fd):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
-    monkeypatch.setattr(atomic.os, "fsync", no_space)
+    monkeypatch.setattr(pfs_io.os, "fsync", no_space)
     res = runner.invoke(app, ["predict", str(PHOTO), str(SAMPLES / "horse.obj"), "--bbox", BOX, "--out", str(keep),
                               *FAST])
     assert res.exit_code == 1, res.output

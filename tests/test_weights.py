@@ -16,7 +16,7 @@ import torch
 from typer.testing import CliRunner
 
 from pfs_cli import weights as W
-from pfs_cli.atomic import file_sha256
+from pfs_cli.io import file_sha256
 from pfs_cli.model import ModelConfig, PoseNet
 from pfs_cli.pose import CONVENTION_ID
 from weights_tools.cli import app

@@ -52,7 +52,7 @@ def inspect(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object.")] = False,
 ) -> None:
     """Show a weight file's config, size, parameter count, provenance and metrics."""
-    from pfs_cli.atomic import file_sha256
+    from pfs_cli.io import file_sha256
     from pfs_cli.weights import (COMPARATOR_KEY, WeightsError, count_parameters, read_manifest, read_state_dict,
                                  resolve_weights)
 

@@ -19,7 +19,7 @@ from typing import Any
 
 from torch import Tensor
 
-from pfs_cli.atomic import file_sha256
+from pfs_cli.io import file_sha256
 from pfs_cli.model.decode import blender_view_to_pfs_deg
 from pfs_cli.model.posenet import PAPER_VIEW_AZIMUTHS_DEG, PAPER_VIEW_ELEVATIONS_DEG, ModelConfig, PoseNet
 from pfs_cli.pose import ANGLE_NAMES, ANGLE_RANGES

@@ -60,7 +60,7 @@ def eval_bop_cmd(
     if not 0.0 <= min_visib <= 1.0:
         raise PfsError(f"--min-visib {min_visib}: must be in [0, 1]")
     if out is not None:
-        from ..atomic import check_output_dir
+        from ..io import check_output_dir
 
         check_output_dir(out, "--out")
     predictor = make_predictor(weights, bf16, tta=tta, tta_passes=tta_passes, refine=refine)
@@ -108,7 +108,7 @@ def eval_synthetic_cmd(
 
     check_tta_passes(tta_passes)
     if out is not None:
-        from ..atomic import check_output_dir
+        from ..io import check_output_dir
 
         check_output_dir(out, "--out")
     rep = evaluate_synthetic(weights or DEFAULT_WEIGHTS_NAME, testset, out_dir=out, bf16=bf16, limit=limit,

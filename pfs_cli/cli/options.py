@@ -72,7 +72,7 @@ def four_numbers(text: str, what: str) -> tuple[float, float, float, float]:
 
 def write_json_atomic(path: Path, obj) -> None:
     """Write JSON through a temporary file and a rename: never a half-written file."""
-    from ..atomic import write_text_atomic
+    from ..io import write_text_atomic
 
     write_text_atomic(path, json.dumps(obj, indent=2) + "\n")
 

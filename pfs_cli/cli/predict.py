@@ -60,7 +60,7 @@ def predict_cmd(
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from ..atomic import JsonlWriter, check_output_dir, check_output_file, read_jsonl
+    from ..io import JsonlWriter, check_output_dir, check_output_file, read_jsonl
     from ..embedding import is_embedding_path, load_embedding
     from ..errors import PfsError
     from ..estimator import PoseEstimator, prepare_image

@@ -58,7 +58,7 @@ def render_views_cmd(
         raise PfsError(f"--style {style!r}: use grey or color")
     if any(abs(e) > 90 for e in els):
         raise PfsError(f"--elevations {elevations}: elevations must be in [-90, 90] deg")
-    from ..atomic import check_output_dir
+    from ..io import check_output_dir
 
     check_output_dir(out, "--out")  # before the work
     t0 = time.perf_counter()
@@ -148,7 +148,7 @@ def embed_shape_cmd(
         from ..embedding import EmbeddingError
 
         raise EmbeddingError(f"{out}: embedding files end in .npz; choose an .npz output path")
-    from ..atomic import check_output_file
+    from ..io import check_output_file
 
     check_output_file(out, "--out")  # before the work
     predictor = make_predictor(weights, bf16, tta=tta, tta_passes=tta_passes)
@@ -181,7 +181,7 @@ def overlay_cmd(
                                           "--side-by-side) in px; 0: the photo's full size.")] = 2048,
 ):
     """Draw the mesh in a given pose over the photo (shaded, semi-transparent, with a contour)."""
-    from ..atomic import check_output_file
+    from ..io import check_output_file
     from ..camera import Intrinsics, validate_bbox
     from ..images import load_image, save_image_atomic
     from ..mesh import load_mesh

@@ -570,7 +570,7 @@ def rerender_view_grid(cache_dir: str | os.PathLike, manifests, view_elevations_
 
     from .corpora import load_manifests
 
-    from pfs_cli.atomic import write_text_atomic
+    from pfs_cli.io import write_text_atomic
 
     cache_dir = Path(cache_dir)
     info = cache_dir / "cache.json"

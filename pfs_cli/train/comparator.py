@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pfs_cli.atomic import write_atomic
+from pfs_cli.io import write_atomic
 from pfs_cli.errors import PfsError
 from pfs_cli.pose import axis_angle_to_rotation
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pfs_cli.atomic import append_jsonl, torch_save_atomic, write_atomic, write_text_atomic
+from pfs_cli.io import append_jsonl, torch_save_atomic, write_atomic, write_text_atomic
 
 from .comparator import RENDERS_PER_TUPLE, ComparatorConfig, ComparatorTrainError, make_tuples
 
@@ -203,7 +203,7 @@ def _copy_atomic(src: Path, dst: Path):
 def train_comparator(cfg: ComparatorConfig, log=print) -> dict:
     """Tuples, fine-tuning and the weight set (see the module doc). Resumable: run it again with the same
     config and it goes on from the chunks and the epoch it finished."""
-    from pfs_cli.atomic import file_sha256
+    from pfs_cli.io import file_sha256
     from pfs_cli.weights import COMPARATOR_KEY, manifest_path, read_manifest, save_comparator
 
     src = _check_setup(cfg)

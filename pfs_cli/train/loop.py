@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pfs_cli.atomic import append_jsonl, torch_save_atomic
+from pfs_cli.io import append_jsonl, torch_save_atomic
 from pfs_cli.views import view_targets
 
 from .config import TrainConfig, TrainError, check_folders, check_stage_options

@@ -1,4 +1,4 @@
-"""Atomic file writes: a temporary file in the same folder, then a rename.
+"""Atomic file writes (a temporary file in the same folder, then a rename), output-path checks, JSON Lines, file hashes.
 
 A reader (or a kill) never sees half a file, and an existing file is only replaced
 once the new one is complete.
