@@ -46,7 +46,7 @@ def main() -> None:
     from pfs_cli.mesh import load_mesh
     from pfs_cli.pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
     from pfs_cli.predict import Predictor
-    from pfs_cli.refine import RefineConfig, Refiner
+    from pfs_cli.predict.refine import RefineConfig, Refiner
 
     mesh = load_mesh(ROOT / "samples" / "horse.obj")
     searches = {"no-comparator": RefineConfig(), "session8": RefineConfig(alternative_starts=0, prior_weight=0.0)}

@@ -7,7 +7,7 @@
     python benchmarks/bench_training.py data --n 100
 
 Results are recorded in benchmarks/training.md. Manifests are taken from
-``<corpora>/manifests/*.json`` (build them with pfs_cli.data.corpora.build_corpora).
+``<corpora>/manifests/*.json`` (build them with pfs_cli.data.corpus_sources.build_corpora).
 """
 
 from __future__ import annotations
@@ -40,7 +40,8 @@ def subset_manifest(corpora_dir: Path, n: int, out: Path) -> Path:
 
 
 def bench_cache(args) -> dict:
-    from pfs_cli.data.cache import CacheConfig, build_cache
+    from pfs_cli.data.cache import CacheConfig
+    from pfs_cli.data.cache_build import build_cache
 
     out = Path(args.out)
     man = subset_manifest(Path(args.corpora), args.n, out)

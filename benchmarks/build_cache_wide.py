@@ -10,7 +10,8 @@ was trained on 80% low-elevation queries with views only at elevations 0 and 30.
 
 import sys
 
-from pfs_cli.data.cache import CacheConfig, build_cache
+from pfs_cli.data.cache import CacheConfig
+from pfs_cli.data.cache_build import build_cache
 
 WIDE = CacheConfig.wide(view_size_px=64, n_queries=16)
 

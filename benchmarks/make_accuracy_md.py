@@ -160,7 +160,7 @@ def main(out_dir: str, earlier: str | None = None) -> None:
          "comparisons). Budgets and what was tried: [trials.md](trials.md)."
          % tuple(f" (sha256 `{str(syn[k]['weights'].get('sha256'))[:16]}`)" if k in syn else "" for k in ("baseline", "pc")),
          "Test-time augmentation (`--tta`, the default of `pfs predict` and `pfs eval`: %s) and render-and-compare "
-         "refinement (`--refine`, the default: docs/OUTPUT.md, `pfs_cli/refine.py`) are on unless a row says "
+         "refinement (`--refine`, the default: docs/OUTPUT.md, `pfs_cli/predict/refine.py`) are on unless a row says "
          "otherwise; neither applies to the Baseline and PC models (no views, no match encoder)."
          % describe_tta(syn["mv"]), "",
          "## Novel objects, synthetic (`pfs eval synthetic`)", "",

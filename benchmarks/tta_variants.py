@@ -10,7 +10,7 @@ composed like the novel test set). Prints one JSON line per variant: transforms,
 import argparse
 import json
 
-from pfs_cli.synthetic_eval import evaluate_synthetic
+from pfs_cli.evaluate.synthetic import evaluate_synthetic
 from pfs_cli.weights import load_weights
 
 VARIANTS = {

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import write_atomic
+from .io import write_npz_atomic
 from .errors import PfsError
 from .mesh import UP_AXES, up_rotation
 
@@ -75,14 +75,21 @@ class ShapeEmbedding:
 
 
 def embedding_meta(mesh, weights_id: dict, config) -> dict:
+    """The meta of an embedding of ``mesh`` (a loaded Mesh) by these weights. ``mesh`` None: an embedding
+    made from given views or points of no known mesh file (an evaluation's cache): ``mesh`` is None and
+    the normalisation the identity, so poses stay in the normalised frame; such an embedding lives in
+    memory only (:func:`load_embedding` refuses a file without a mesh)."""
+    if mesh is None:
+        mesh_meta, norm = None, {"R_orig2canon": np.eye(3).tolist(), "center_canon": [0.0, 0.0, 0.0], "scale": 1.0}
+    else:
+        mesh_meta = {"path": str(Path(mesh.path).resolve()), "sha256": mesh.sha256, "up": mesh.up,
+                     "faces": int(len(mesh.faces))}
+        norm = {"R_orig2canon": mesh.R_orig2canon.tolist(), "center_canon": [float(v) for v in mesh.center_canon],
+                "scale": float(mesh.scale)}
     return {
         "format": EMBEDDING_FORMAT,
-        "mesh": {"path": str(Path(mesh.path).resolve()), "sha256": mesh.sha256, "up": mesh.up, "faces": int(len(mesh.faces))},
-        "normalisation": {
-            "R_orig2canon": mesh.R_orig2canon.tolist(),
-            "center_canon": [float(v) for v in mesh.center_canon],
-            "scale": float(mesh.scale),
-        },
+        "mesh": mesh_meta,
+        "normalisation": norm,
         "weights": dict(weights_id),
         "encoder": config.encoder,
         "views": {
@@ -109,7 +116,7 @@ def save_embedding(emb: ShapeEmbedding, path: str | os.PathLike) -> Path:
     feature = np.zeros(0, np.float32) if emb.feature is None else np.asarray(emb.feature, np.float32)
     meta_dict = {**emb.meta, FEATURE_SHA256_KEY: feature_sha256(feature)}
     meta = np.frombuffer(json.dumps(meta_dict).encode("utf-8"), dtype=np.uint8)
-    write_atomic(path, lambda f: np.savez(f, feature=feature, meta=meta), mode="wb")
+    write_npz_atomic(path, {"feature": feature, "meta": meta}, compressed=False)
     return path
 
 

@@ -181,14 +181,6 @@ def resize_and_pad(img, bbox_xywh, size: int):
     return canvas
 
 
-def to_tensor_layout(img, mean=None, std=None) -> np.ndarray:
-    """PIL RGB -> float32 (3, H, W) in [0, 1], optionally normalised ``(x - mean) / std``."""
-    a = np.asarray(img.convert("RGB"), dtype=np.float32) / 255.0
-    if mean is not None:
-        a = (a - np.asarray(mean, np.float32)) / np.asarray(std, np.float32)
-    return np.ascontiguousarray(a.transpose(2, 0, 1))
-
-
 def save_image_atomic(img, path: str | os.PathLike) -> None:
     """Write a PIL image through a temporary file and rename, so no half-written file is left."""
     from .io import write_atomic

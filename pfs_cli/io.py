@@ -1,7 +1,8 @@
 """Atomic file writes (a temporary file in the same folder, then a rename), output-path checks, JSON Lines, file hashes.
 
 A reader (or a kill) never sees half a file, and an existing file is only replaced
-once the new one is complete.
+once the new one is complete. Every atomic write of pfs goes through :func:`write_atomic`
+(text, bytes, copies, npz, torch checkpoints: the helpers below).
 """
 
 from __future__ import annotations
@@ -61,19 +62,23 @@ def _os_error(p: Path, e: OSError) -> OutputError:
     return OutputError(f"{p}: cannot write ({why}); an earlier file there, if any, is unchanged")
 
 
-def write_atomic(path: str | os.PathLike, write, mode: str = "w") -> Path:
-    """Call ``write(f)`` on a temporary file opened with ``mode``, then rename it to ``path``.
+TEMP_GLOB = ".*.tmp*"  # the temporary files of write_atomic: ".<name>.tmp<pid>" (no suffix: a "*.npz" glob skips them)
+
+
+def write_atomic(path: str | os.PathLike, write, mode: str = "w", encoding: str = "utf-8") -> Path:
+    """Call ``write(f)`` on a temporary file opened with ``mode`` (text in ``encoding``), then rename it
+    to ``path``; missing folders above it are made.
 
     An OS failure (a full disk, a folder in the way, no permission) is one :class:`OutputError`
     line, and the file that was at ``path`` before stays as it was.
     """
     p = Path(path)
-    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}{p.suffix}")
+    tmp = p.with_name(f".{p.name}.tmp{os.getpid()}")  # TEMP_GLOB matches it
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
         if p.is_dir():
             raise OutputError(f"{p}: is a folder; give a file path")
-        with open(tmp, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as f:
+        with open(tmp, mode, **({} if "b" in mode else {"encoding": encoding})) as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())
@@ -89,8 +94,39 @@ def write_atomic(path: str | os.PathLike, write, mode: str = "w") -> Path:
     return p
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
-    return write_atomic(path, lambda f: f.write(text))
+def remove_temp_files(folder: str | os.PathLike) -> None:
+    """Delete the temporary files that killed atomic writes left in ``folder`` (not in its sub-folders)."""
+    for tmp in Path(folder).glob(TEMP_GLOB):
+        tmp.unlink(missing_ok=True)
+
+
+def write_text_atomic(path: str | os.PathLike, text: str, encoding: str = "utf-8") -> Path:
+    """``text`` to ``path`` atomically (JSON, manifests, configs)."""
+    return write_atomic(path, lambda f: f.write(text), encoding=encoding)
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    """``data`` to ``path`` atomically."""
+    return write_atomic(path, lambda f: f.write(data), mode="wb")
+
+
+def copy_atomic(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
+    """A copy of the file ``src``'s bytes at ``dst``, atomically."""
+    import shutil
+
+    def write(f):
+        with open(src, "rb") as s:
+            shutil.copyfileobj(s, f)
+
+    return write_atomic(dst, write, mode="wb")
+
+
+def write_npz_atomic(path: str | os.PathLike, arrays: dict, compressed: bool = True) -> int:
+    """``np.savez_compressed`` (or ``np.savez``) of ``arrays`` to ``path`` atomically; returns its size in bytes."""
+    import numpy as np
+
+    save = np.savez_compressed if compressed else np.savez
+    return write_atomic(path, lambda f: save(f, **arrays), mode="wb").stat().st_size
 
 
 def torch_save_atomic(obj, path: str | os.PathLike) -> Path:

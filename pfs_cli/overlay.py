@@ -2,7 +2,7 @@
 
 The pose comes in the ``pfs-pose/1`` record written by ``pfs predict`` (see
 docs/OUTPUT.md): an egocentric ``R_obj2cam`` + ``t_obj2cam`` with intrinsics, or an
-allocentric viewpoint + box, placed in the box with :func:`pfs_cli.placement.place_in_box`.
+allocentric viewpoint + box, placed in the box with :func:`pfs_cli.camera.place_in_box`.
 """
 
 from __future__ import annotations
@@ -11,8 +11,7 @@ import numpy as np
 
 from .errors import PfsError
 
-from .camera import Intrinsics
-from .placement import assumed_intrinsics, place_in_box
+from .camera import Intrinsics, assumed_intrinsics, place_in_box
 
 OVERLAY_RGB = (40, 200, 255)  # tint of the shaded mesh
 CONTOUR_RGB = (255, 230, 0)

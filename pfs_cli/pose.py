@@ -122,9 +122,6 @@ class Viewpoint:
     def from_dict(cls, d: dict) -> "Viewpoint":
         return cls(float(d["azimuth"]), float(d["elevation"]), float(d.get("inplane", 0.0)))
 
-    def to_rotation(self) -> np.ndarray:
-        return viewpoint_to_rotation(self)
-
 
 def camera_direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
     """Unit vector from the object origin to the camera, in ``obj`` (C(a, e) above)."""

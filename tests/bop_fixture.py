@@ -23,12 +23,13 @@ import hashlib
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
 
 from pfs_cli.camera import Intrinsics, bbox_center, egocentric_to_allocentric, mask_to_bbox, ray_direction
-from pfs_cli.pose import Viewpoint, axis_angle_to_rotation, random_rotation, rotation_to_viewpoint
+from pfs_cli.pose import axis_angle_to_rotation, random_rotation, rotation_to_viewpoint
 
 OBJ_ASYM = 1
 OBJ_SYM = 2
@@ -201,15 +202,19 @@ def make_tiny_bop(
 # --- predictors built from the ground truth ------------------------------------------------------
 
 
-@dataclass
-class FakeEstimate:
-    """What the harness reads from a pfs_cli.predict.PoseEstimate."""
+class _StandIn:
+    """What the evaluation reads of a predictor besides its calls (pfs_cli.evaluate.runner.EvalPredictor)."""
 
-    R_obj2cam: np.ndarray
-    t_obj2cam: np.ndarray | None
-    viewpoint: Viewpoint | None
-    confidence: dict
-    frame: str = "egocentric"
+    tta, tta_passes, refine, comparator_sha256 = False, 1, False, None
+    config = SimpleNamespace(crop_context=None)
+
+
+def _estimate(R, t, bbox, intr, confidence: dict, t_note: str):
+    """A pfs_cli.predict.PoseEstimate of the egocentric ``R`` (its viewpoint along the box ray)."""
+    from pfs_cli.predict.predictor import PoseEstimate
+
+    R_allo = R if intr is None else egocentric_to_allocentric(R, ray_direction(bbox_center(bbox), intr.K))
+    return PoseEstimate(rotation_to_viewpoint(R_allo), confidence, [], R, t, "egocentric", t_note, tuple(bbox))
 
 
 def _image_key(img) -> str:
@@ -228,11 +233,11 @@ def _value(v, inst):
     return v(inst) if callable(v) else v
 
 
-class OraclePredictor:
+class OraclePredictor(_StandIn):
     """Returns the ground-truth pose of the instance a box belongs to, optionally perturbed.
 
     ``R_pred = R_cam_offset @ R_gt @ R_obj_offset``, ``t_pred = t_gt + t_offset`` (camera frame, mm),
-    each offset a constant or a function of the :class:`pfs_cli.bop.BopInstance`. When the embedding
+    each offset a constant or a function of the :class:`pfs_cli.evaluate.BopInstance`. When the embedding
     is another object's mesh, the rotation is further turned by ``wrong_shape_deg`` about the camera x
     axis (a method that reads the shape fails without the right one). ``no_translation``: t is None.
     """
@@ -249,7 +254,7 @@ class OraclePredictor:
         no_translation: bool = False,
         name: str = "oracle",
     ):
-        from pfs_cli.bop import load_bop_dataset
+        from pfs_cli.evaluate.bop_format import load_bop_dataset
         from pfs_cli.images import load_image
 
         self.weights_id = {"name": name, "sha256": "0" * 64}
@@ -293,15 +298,13 @@ class OraclePredictor:
             if embedding["obj_id"] != inst.obj_id:
                 R = axis_angle_to_rotation([1, 0, 0], self.wrong_shape_deg) @ R
             t = None if self.no_translation else inst.t_obj2cam + (0 if self.t_offset is None else _value(self.t_offset, inst))
-            vp = None
-            if intr is not None:
-                vp = rotation_to_viewpoint(egocentric_to_allocentric(R, ray_direction(bbox_center(bbox), intr.K)))
-            out.append(FakeEstimate(R, t, vp, {"azimuth": 1.0, "elevation": 1.0, "inplane": 1.0}))
+            out.append(_estimate(R, t, bbox, intr, {"azimuth": 1.0, "elevation": 1.0, "inplane": 1.0},
+                                 "oracle: the true t of the instance the box belongs to, plus the offset"))
         self.n_predicted += len(out)
         return out
 
 
-class ConstantPredictor:
+class ConstantPredictor(_StandIn):
     """A shape-less stand-in: the same rotation for every box (identity by default), t on the box ray."""
 
     def __init__(self, R=None, depth_mm: float = 500.0, name: str = "constant"):
@@ -318,5 +321,5 @@ class ConstantPredictor:
         out = []
         for bbox, intr in zip(bboxes_xywh, intrinsics):
             t = translation_on_ray(ray_direction(bbox_center(bbox), intr.K), self.depth_mm)
-            out.append(FakeEstimate(self.R, t, None, {}))
+            out.append(_estimate(self.R, t, bbox, intr, {}, "constant: on the box ray at a fixed depth"))
         return out

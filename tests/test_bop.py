@@ -16,7 +16,7 @@ try:
 except ImportError:  # tests/ imported as a package
     from tests.bop_fixture import OBJ_ASYM, OBJ_SYM, ROT_Z_180, ConstantPredictor, OraclePredictor, make_tiny_bop
 
-from pfs_cli.bop import BopError, load_bop_dataset, read_box_file, run_bop_eval
+from pfs_cli.evaluate import BopError, load_bop_dataset, read_box_file, run_bop_eval
 from pfs_cli.errors import PfsError
 from pfs_cli.pose import axis_angle_to_rotation
 

@@ -15,7 +15,9 @@ import numpy as np
 import pytest
 
 from conftest import asymmetric_trimesh, iou
-from pfs_cli.data.cache import CacheConfig, build_cache, query_intrinsics, render_view_grid
+from pfs_cli.data.cache import CacheConfig, read_sample_meta
+from pfs_cli.data.cache_build import build_cache
+from pfs_cli.data.cache_render import query_intrinsics, render_view_grid
 from pfs_cli.data.corpora import Manifest, MeshEntry, write_manifest
 from pfs_cli.data.dataset import (
     AugmentConfig,
@@ -165,7 +167,7 @@ def test_build_resume_failures_and_dataset(tmp_path):
     with np.load(cache / "samples" / "procedural-0.npz") as z:
         assert z["views"].shape == (2, 24, 48, 48) and z["views"].dtype == np.uint8
         assert z["q0_color"].shape == (96, 96, 3) and z["q0_mask"].any()
-        assert json.loads(str(z["meta"]))["id"] == "procedural-0"
+    assert read_sample_meta(cache / "samples" / "procedural-0.npz")["id"] == "procedural-0"
 
     items = cache_items(cache, [man], splits=("train",))
     assert len(items) == 3
@@ -187,7 +189,7 @@ def test_build_resume_failures_and_dataset(tmp_path):
 def test_a_killed_build_resumes(tmp_path):
     man = _procedural_manifest(tmp_path, 4)
     cache = tmp_path / "cache"
-    code = (f"from pfs_cli.data.cache import build_cache, CacheConfig; import json\n"
+    code = (f"from pfs_cli.data.cache import CacheConfig; from pfs_cli.data.cache_build import build_cache; import json\n"
             f"cfg = CacheConfig(**json.loads({json.dumps(json.dumps(CFG.to_dict()))}))\n"
             f"r = build_cache([{str(man)!r}], {str(cache)!r}, cfg, workers=1, progress=False)\n"
             f"print('DONE', r.done, r.skipped_existing, len(r.failed))\n")
@@ -283,7 +285,8 @@ def test_rerender_views_adds_elevations_and_keeps_the_queries(tmp_path, renderer
 def test_an_interrupted_rerender_is_refused_until_run_again(tmp_path):
     """A rerender-views stopped midway leaves samples of two view grids: readers refuse the cache in one
     line naming the command to finish it, and running it again completes it."""
-    from pfs_cli.data.cache import CacheError, load_cache_config, rerender_view_grid
+    from pfs_cli.data.cache import CacheError, load_cache_config
+    from pfs_cli.data.cache_build import rerender_view_grid
     from pfs_cli.data.corpora import load_manifests
 
     man = _procedural_manifest(tmp_path, 2)
@@ -310,7 +313,7 @@ def test_photo_lighting_changes_only_the_light_and_keeps_older_caches_digest(tmp
     with pytest.raises(ValueError, match="photo_light_prob"):
         CacheConfig(photo_light_prob=1.5)
 
-    from pfs_cli.data.cache import render_mesh_samples
+    from pfs_cli.data.cache_render import render_mesh_samples
 
     from pfs_cli.data.corpora import load_manifests
 
@@ -333,7 +336,7 @@ def test_query_distance_changes_the_perspective_not_the_viewpoint_or_size(tmp_pa
         CacheConfig(distance=(0.9, 3.0))
     with pytest.raises(ValueError, match="distance"):
         CacheConfig(distance=(5.0, 3.0))
-    from pfs_cli.data.cache import render_mesh_samples
+    from pfs_cli.data.cache_render import render_mesh_samples
 
     from pfs_cli.data.corpora import load_manifests
 

@@ -21,6 +21,7 @@ def test_corpora_cache_train_and_synthetic_eval(tmp_path):
         "--splits", "train", "--seed", 1, "--photo-light", 0.5, "--limit", 1)
     rec = json.loads((tmp_path / "cache2" / "cache.json").read_text())["config"]
     assert rec["seed"] == 1 and rec["photo_light_prob"] == 0.5
+    assert rec["view_az_step_deg"] == 15.0  # the CLI's default grid: cache.SHIPPED_VIEW_AZ_STEP_DEG, not CacheConfig's 5
     bad_light = pfs("data", "build-cache", man, "--out", tmp_path / "cache3", "--photo-light", 2, ok=False)
     assert bad_light.returncode == 1 and "photo_light_prob" in bad_light.stderr and "Traceback" not in bad_light.stderr
     cfg = {"cache_dir": str(tmp_path / "cache"), "manifests": [str(man)], "run_dir": str(tmp_path / "run"),

@@ -1,6 +1,6 @@
 """Converting original PoseFromShape checkpoints.
 
-A fake checkpoint is built here from ORIGINAL_CHECKPOINT.md alone (exact key names
+A fake checkpoint is built here from the documented layout alone (docs/WEIGHTS.md; exact key names
 and shapes, random tensors, ``module.`` prefixes, the {'epoch', 'state_dict',
 'optimizer'} wrapper). After conversion, pfs' PoseNet must reproduce a reference
 forward pass written below with torch.nn.functional on the RAW original state

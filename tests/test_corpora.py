@@ -11,17 +11,14 @@ import numpy as np
 import pytest
 import trimesh
 
-from pfs_cli.data.corpora import (
-    CorpusError,
-    assign_split,
+from pfs_cli.data.corpora import CorpusError, assign_split, load_manifest, write_manifest
+from pfs_cli.data.corpus_sources import (
     check_sh3d_rotation,
     folder_corpus,
-    load_manifest,
     procedural_corpus,
     pybullet_corpus,
     sh3d_catalogue_entries,
     sh3d_corpus,
-    write_manifest,
 )
 from pfs_cli.mesh import load_mesh
 

@@ -1,4 +1,4 @@
-"""Metrics against hand-computed cases (pfs_cli.evaluate)."""
+"""Metrics against hand-computed cases (pfs_cli.evaluate.metrics)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from pfs_cli import evaluate as ev
+from pfs_cli.evaluate import metrics as ev
 from pfs_cli.pose import angle_to_rotation_x, angle_to_rotation_y, angle_to_rotation_z
 
 

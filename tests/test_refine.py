@@ -1,4 +1,4 @@
-"""Render-and-compare refinement (pfs_cli.refine): its moves, and the shipped weights recovering the
+"""Render-and-compare refinement (pfs_cli.predict.refine): its moves, and the shipped weights recovering the
 sample photos' ground-truth viewpoints from starts that are off, as `pfs predict` reports them."""
 
 import json
@@ -17,7 +17,7 @@ from pfs_cli.pose import (
     rotation_to_viewpoint,
     viewpoint_to_rotation,
 )
-from pfs_cli.refine import RefineConfig, distance_from_box, flipped, move
+from pfs_cli.predict.refine import RefineConfig, distance_from_box, flipped, move
 
 PHOTOS = SAMPLES / "photos"
 SCHEMA = json.loads((ROOT / "docs" / "pose.schema.json").read_text())
@@ -126,7 +126,7 @@ def test_starts_are_the_network_its_flip_and_distinct_alternatives(shipped):
     kinds = ref.starts(vp, alts)
     assert [k for k, _ in kinds] == ["network", "azimuth flip", "alternative"]
     assert kinds[2][1] == alts[2] and kinds[1][1] == flipped(vp)
-    from pfs_cli.refine import Refiner
+    from pfs_cli.predict.refine import Refiner
 
     two = Refiner(shipped.model, shipped.renderer, RefineConfig(flip_start=False, alternative_starts=2))
     assert [v for _, v in two.starts(vp, alts)] == [vp, alts[1], alts[2]]  # no flip: 225 deg is distinct
@@ -139,7 +139,7 @@ def test_a_comparator_scores_the_search_or_polishes_its_result(shipped, horse_pa
 
     from pfs_cli.mesh import load_mesh
     from pfs_cli.model.encoders import MatchComparator
-    from pfs_cli.refine import Refiner
+    from pfs_cli.predict.refine import Refiner
 
     img, gt = _photo(0)
     truth = Viewpoint.from_dict(gt["viewpoint"])
@@ -177,7 +177,7 @@ def test_the_polish_weighs_the_network_belief(shipped, horse_path, one_torch_thr
     from dataclasses import replace
 
     from pfs_cli.mesh import load_mesh
-    from pfs_cli.refine import Refiner
+    from pfs_cli.predict.refine import Refiner
 
     img, gt = _photo(0)
     truth = Viewpoint.from_dict(gt["viewpoint"])

@@ -120,7 +120,7 @@ def test_osmesa_fallback_renders_the_same_views(tmp_path, renderer, horse_path):
 def test_lighting_applies_to_one_render_only(renderer, horse_path):
     """``render(..., lighting=)`` changes the lights and material of that render; the next render without
     it is the default one again, pixel for pixel."""
-    from pfs_cli.render import Light, Lighting
+    from pfs_cli.lighting import Light, Lighting
 
     mesh = load_mesh(horse_path)
     R, t, intr = viewpoint_to_rotation(Viewpoint(40, 15, 0)), np.array([0.0, 0.0, 3.0]), Intrinsics.from_fov(96, 96, 40.0)

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import torch
 
-from pfs_cli.data.cache import CacheConfig, build_cache
+from pfs_cli.data.cache import CacheConfig
+from pfs_cli.data.cache_build import build_cache
 from pfs_cli.data.corpora import Manifest, MeshEntry, write_manifest
 from pfs_cli.train import TrainConfig, TrainError, train
 
@@ -155,7 +156,7 @@ def test_cache_and_run_folders_must_be_set(tmp_path):
 def test_synthetic_testset_and_report(tmp_path):
     from pfs_cli.data.procedural import write_shape
     from pfs_cli.model import ModelConfig, PoseNet
-    from pfs_cli.synthetic_eval import build_synthetic_testset, evaluate_synthetic
+    from pfs_cli.evaluate.synthetic import build_synthetic_testset, evaluate_synthetic
 
     entries = [MeshEntry(f"procedural-{s}", "procedural", f"seed {s}", str(write_shape(s, tmp_path / "shapes")), "z",
                          "CC0", cat, "novel") for s, cat in ((10, "a"), (11, "b"), (12, "train-only"))]
@@ -186,7 +187,7 @@ def test_synthetic_testset_and_report(tmp_path):
     assert abs(rec["err_deg"] - geodesic_error_deg(viewpoint_to_rotation(Viewpoint(*rec["pred_deg"])),
                                                    viewpoint_to_rotation(Viewpoint(*rec["true_deg"])))) < 1e-6
     # weights wanting views at an elevation the test set lacks: one clear error naming the fix
-    from pfs_cli.synthetic_eval import SyntheticTestsetError
+    from pfs_cli.evaluate.synthetic import SyntheticTestsetError
 
     az = (0.0, 60.0, 120.0, 180.0, 240.0, 300.0)
     wide = PoseNet(ModelConfig(resnet_width=8, image_size_px=64, view_size_px=32, view_azimuths_deg=az * 3,

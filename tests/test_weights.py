@@ -15,6 +15,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from pfs_cli import weight_files as WF
 from pfs_cli import weights as W
 from pfs_cli.io import file_sha256
 from pfs_cli.model import ModelConfig, PoseNet
@@ -81,7 +82,7 @@ def test_make_random_weights_records_provenance(tiny_weights):
     torch.manual_seed(123)
     W.make_random_weights(path.with_name("again.pt"), cfg, seed=3)
     assert torch.equal(torch.rand(1), expected_next)
-    a, b = W.read_state_dict(path), W.read_state_dict(path.with_name("again.pt"))
+    a, b = WF.read_state_dict(path), WF.read_state_dict(path.with_name("again.pt"))
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
@@ -140,14 +141,14 @@ def test_not_a_weights_file_refused(tmp_path):
     text = tmp_path / "notes.pt"
     text.write_text("hello, not weights")
     with pytest.raises(W.WeightsError) as e:
-        W.read_state_dict(text)
+        WF.read_state_dict(text)
     assert "not a torch weights file" in one_line_error(e)
     with pytest.raises(W.WeightsError) as e:
         W.load_weights(text)  # no manifest either: refused before any unpickling
     assert "manifest" in one_line_error(e)
     torch.save(torch.zeros(3), tmp_path / "tensor.pt")
     with pytest.raises(W.WeightsError, match="not a state dict"):
-        W.read_state_dict(tmp_path / "tensor.pt")
+        WF.read_state_dict(tmp_path / "tensor.pt")
     with pytest.raises(W.WeightsError, match="no such weights file"):
         W.load_weights(tmp_path / "absent.pt")
 
@@ -159,12 +160,12 @@ class NotATensor:
 def test_pickle_with_objects_refused(tmp_path):
     torch.save({"conv.weight": torch.zeros(1), "config": NotATensor()}, tmp_path / "evil.pt")
     with pytest.raises(W.WeightsError) as e:
-        W.read_state_dict(tmp_path / "evil.pt")
+        WF.read_state_dict(tmp_path / "evil.pt")
     msg = one_line_error(e)
     assert "refuses to unpickle" in msg and "NotATensor" in msg
     torch.save({"epoch": 3, "state_dict": {"a": torch.zeros(1)}}, tmp_path / "orig.pt")
     with pytest.raises(W.WeightsError) as e:
-        W.read_state_dict(tmp_path / "orig.pt")
+        WF.read_state_dict(tmp_path / "orig.pt")
     assert "convert-original" in one_line_error(e)
 
 

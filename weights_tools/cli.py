@@ -53,8 +53,8 @@ def inspect(
 ) -> None:
     """Show a weight file's config, size, parameter count, provenance and metrics."""
     from pfs_cli.io import file_sha256
-    from pfs_cli.weights import (COMPARATOR_KEY, WeightsError, count_parameters, read_manifest, read_state_dict,
-                                 resolve_weights)
+    from pfs_cli.weight_files import read_state_dict
+    from pfs_cli.weights import COMPARATOR_KEY, WeightsError, count_parameters, read_manifest, resolve_weights
 
     try:
         path = resolve_weights(file)

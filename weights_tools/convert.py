@@ -1,6 +1,6 @@
 """Convert the authors' PoseFromShape checkpoints (MultiView, PointCloud) to pfs weights.
 
-Facts used (ORIGINAL_CHECKPOINT.md): a ``torch.save({'epoch', 'state_dict',
+Facts used (docs/WEIGHTS.md, "Converting the authors' checkpoints"): a ``torch.save({'epoch', 'state_dict',
 'optimizer'})`` file, possibly with ``module.`` key prefixes, whose state dict
 names match :class:`pfs_cli.model.PoseNet` one to one (``img_encoder.*``,
 ``shape_encoder.render_encoder.*`` or ``shape_encoder.conv1..3/bn1..3``,
@@ -23,12 +23,8 @@ from pfs_cli.io import file_sha256
 from pfs_cli.model.decode import blender_view_to_pfs_deg
 from pfs_cli.model.posenet import PAPER_VIEW_AZIMUTHS_DEG, PAPER_VIEW_ELEVATIONS_DEG, ModelConfig, PoseNet
 from pfs_cli.pose import ANGLE_NAMES, ANGLE_RANGES
-from pfs_cli.weights import (
-    WeightsError,
-    check_state_dict_matches,
-    load_tensor_file,
-    save_weights,
-)
+from pfs_cli.weight_files import WeightsError, check_state_dict_matches, load_tensor_file
+from pfs_cli.weights import save_weights
 
 ORIGINAL_SIZE_PX = 224  # query and view side the authors trained with
 ORIGINAL_N_VIEWS = 12

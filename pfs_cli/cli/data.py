@@ -23,7 +23,7 @@ def data_build_corpora_cmd(
     seed: Annotated[int, typer.Option(help="Seed of the splits and procedural shapes.")] = 0,
 ):
     """Write one manifest per corpus (mesh id, source, licence, category, split), with seeded splits."""
-    from ..data.corpora import build_corpora
+    from ..data.corpus_sources import build_corpora
 
     names = tuple(c for c in corpora.split(",") if c)
     paths = build_corpora(out, corpora=names, seed=seed, n_procedural=n_procedural, folders=tuple(folder or ()),
@@ -74,7 +74,8 @@ def data_build_cache_cmd(
     out: Annotated[Path, typer.Option("--out", "-o", help="Cache folder (resumable: finished meshes are kept).")],
     splits: Annotated[str, typer.Option(help="Manifest splits to render.")] = "train,val",
     workers: Annotated[int, typer.Option(help="Render worker processes (spawn).")] = 2,
-    view_az_step: Annotated[float, typer.Option("--view-az-step", help="Azimuth step of the view grid, deg (divides 60).")] = 15.0,
+    view_az_step: Annotated[Optional[float], typer.Option("--view-az-step", help="Azimuth step of the view grid, deg "
+                            "(divides 60; default 15, the shipped model's caches: cache.SHIPPED_VIEW_AZ_STEP_DEG).")] = None,
     view_size: Annotated[int, typer.Option("--view-size", help="Grid view side, px (the model's view size).")] = 64,
     queries: Annotated[int, typer.Option(help="Query renders per mesh.")] = 16,
     view_elevations: Annotated[Optional[str], typer.Option(
@@ -91,10 +92,12 @@ def data_build_cache_cmd(
     retry_failed: Annotated[bool, typer.Option("--retry-failed", help="Try the meshes that failed before again.")] = False,
 ):
     """Render the sample cache: per mesh a grid of grey views and many random query renders."""
-    from ..data.cache import CacheConfig, build_cache
+    from ..data.cache import SHIPPED_VIEW_AZ_STEP_DEG, CacheConfig
+    from ..data.cache_build import build_cache
     from ..errors import PfsError
 
-    kw = {"view_size_px": view_size, "view_az_step_deg": view_az_step, "n_queries": queries, "seed": seed,
+    az_step = SHIPPED_VIEW_AZ_STEP_DEG if view_az_step is None else view_az_step
+    kw = {"view_size_px": view_size, "view_az_step_deg": az_step, "n_queries": queries, "seed": seed,
           "photo_light_prob": photo_light}
     if view_elevations is not None:
         kw["view_elevations_deg"] = parse_elevations(view_elevations)
@@ -124,7 +127,7 @@ def data_rerender_views_cmd(
                                                  "(--view-elevations=-30,0,30,60).")],
 ):
     """Re-render only the view grid of a cache at other elevations; its query renders stay as they are."""
-    from ..data.cache import rerender_view_grid
+    from ..data.cache_build import rerender_view_grid
 
     rep = rerender_view_grid(cache, [str(m) for m in manifests], parse_elevations(view_elevations))
     stderr_console().print(f"{rep['rerendered']} meshes re-rendered at elevations {rep['view_elevations_deg']} "
@@ -148,7 +151,7 @@ def data_build_testset_cmd(
     distance: DistanceOpt = None,
 ):
     """Render the fixed-seed synthetic test set (backgrounds and textures not used in training)."""
-    from ..synthetic_eval import build_synthetic_testset
+    from ..evaluate.synthetic import build_synthetic_testset
 
     info = build_synthetic_testset([str(m) for m in manifests], out, queries_per_mesh=queries_per_mesh, seed=seed,
                                    max_meshes=max_meshes, workers=workers, splits=tuple(splits.split(",")),

@@ -48,7 +48,7 @@ def eval_bop_cmd(
     """Accuracy on a BOP-format dataset (real photos, ground-truth poses): Acc_pi/6, MedErr, ADD(-S)-0.1d."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from ..bop import run_bop_eval
+    from ..evaluate.bop import run_bop_eval
     from ..errors import PfsError
 
     obj_ids = None
@@ -103,7 +103,7 @@ def eval_synthetic_cmd(
 ):
     """Acc_pi/6 and MedErr on a synthetic test set of held-out meshes, per category and mean."""
     from ..model.decode import tta_transforms
-    from ..synthetic_eval import evaluate_synthetic
+    from ..evaluate.synthetic import evaluate_synthetic
     from ..weights import DEFAULT_WEIGHTS_NAME
 
     check_tta_passes(tta_passes)

@@ -63,9 +63,8 @@ def predict_cmd(
     from ..io import JsonlWriter, check_output_dir, check_output_file, read_jsonl
     from ..embedding import is_embedding_path, load_embedding
     from ..errors import PfsError
-    from ..estimator import PoseEstimator, prepare_image
     from ..images import MAX_IMAGE_PIXELS
-    from ..predict import read_boxes_file
+    from ..predict import PoseEstimator, prepare_image, read_boxes_file
 
     t_start = time.perf_counter()
     files, skipped = list_images(images)

@@ -7,7 +7,7 @@ Train / test separation (the synthetic test set must use backgrounds and texture
 never seen in training):
 
 * procedural families :data:`TRAIN_FAMILIES` are used in training; :data:`TEST_FAMILIES`
-  only by :mod:`pfs_cli.synthetic_eval`;
+  only by :mod:`pfs_cli.evaluate.synthetic`;
 * the pybullet_data images are split by a hash of their relative path
   (:func:`image_split`): about 25% are test-only.
 """

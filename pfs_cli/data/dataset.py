@@ -19,16 +19,15 @@ the rotation by ``d`` about the object's +Z):
 
 All four are checked against fresh renders in tests/test_cache.py.
 
-Curriculum (``realism``, NOTES.md: the appearance gap between queries and grey views is the
-obstacle): level 0 = the grey query (the views' style) on black; 1 = the grey query tinted, on
-procedural backgrounds; 2 = the colour render (random material and lights) on procedural /
+Curriculum (``realism``; early trials, benchmarks/trials.md: the appearance gap between queries
+and grey views is the obstacle): level 0 = the grey query (the views' style) on black; 1 = the grey
+query tinted, on procedural backgrounds; 2 = the colour render (random material and lights) on procedural /
 image backgrounds with clutter and occluders, low resolution, colour jitter, blur, grey-scale.
 A fractional level mixes the two neighbours (1.3 = 70% level 1, 30% level 2).
 """
 
 from __future__ import annotations
 
-import json
 import math
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -396,8 +395,3 @@ class SampleDataset:
         z = self.lru.file(it.path)
         j = int(rng.integers(it.n_queries))
         return z[f"q{j}_color"], z[f"q{j}_mask"]
-
-
-def sample_meta(path: str) -> dict:
-    with np.load(path, allow_pickle=False) as z:
-        return json.loads(str(z["meta"]))

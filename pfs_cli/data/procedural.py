@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pfs_cli.io import write_atomic
 from pfs_cli.pose import random_rotation
 
 PRIMITIVES = ("box", "cylinder", "cone", "capsule", "ellipsoid", "torus")
@@ -131,11 +132,5 @@ def write_shape(seed: int, folder: str | os.PathLike, texture_size: int = 128) -
         out = folder / f"proc-{int(seed):06d}.glb"
     else:
         out = folder / f"proc-{int(seed):06d}.ply"
-    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
-    try:
-        mesh.export(str(tmp), file_type=out.suffix[1:])
-        os.replace(tmp, out)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    write_atomic(out, lambda f: mesh.export(file_obj=f, file_type=out.suffix[1:]), mode="wb")
     return out

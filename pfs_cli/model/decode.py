@@ -26,7 +26,7 @@ The authors' views were rendered in Blender with the camera at
 ``(r cos e sin a, r cos e cos a, r sin e)`` in Blender's Z-up frame; Blender's
 default import of a Y-up OBJ is pfs' ``--up y`` rotation, so their view at
 Blender azimuth ``a`` is pfs azimuth ``180 - a`` (:func:`blender_view_to_pfs_deg`;
-derived from ORIGINAL_CHECKPOINT.md, UNVERIFIED against the Blender script).
+derived from the authors' code as docs/WEIGHTS.md describes it, UNVERIFIED against the Blender script).
 """
 
 from __future__ import annotations

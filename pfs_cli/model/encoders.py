@@ -2,7 +2,7 @@
 
 Inputs here are already normalised (see :func:`pfs_cli.model.posenet.normalise_images`);
 the encoders are plain networks. Parameter names mirror the original
-PoseFromShape checkpoints (see ORIGINAL_CHECKPOINT.md):
+PoseFromShape checkpoints (docs/WEIGHTS.md, "Converting the authors' checkpoints"):
 
 * :class:`ImageEncoder` is itself a ResNet-18 (keys ``img_encoder.conv1...``,
   ``img_encoder.fc``), fc ``8 * width -> img_feature_dim`` (1024 in the paper).

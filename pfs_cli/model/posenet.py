@@ -93,8 +93,10 @@ class ModelConfig:
     view_azimuths_deg: tuple[float, ...] = PAPER_VIEW_AZIMUTHS_DEG
     # Per-view camera elevations, degrees, same order and length as view_azimuths_deg.
     view_elevations_deg: tuple[float, ...] = PAPER_VIEW_ELEVATIONS_DEG
-    # How the views must look: 'pfs' (pfs_cli.render) or 'blender-original' (the authors'
-    # Blender 2.77 renders: untextured, two point lamps, cropped to the box; see docs/WEIGHTS.md).
+    # The view style the weights were trained on: 'pfs' (pfs_cli.render's grey views) or 'blender-original'
+    # (converted original checkpoints: the authors' Blender 2.77 renders). A label only, recorded in the
+    # manifest and in embeddings (which must match it): every model's views are rendered by pfs_cli.render
+    # in its grey style; nothing imitates Blender's (docs/WEIGHTS.md, "Not matched: the renders").
     view_style: str = "pfs"
     # Feature size F per view ('mv'); the shape feature is V * F (256 in the paper).
     view_feature_dim: int = 256

@@ -1,7 +1,7 @@
 """Training the refinement's comparator: ranking tuples -> fine-tuned match-trunk blocks -> a weight set.
 
 The comparator (:class:`pfs_cli.model.encoders.MatchComparator`) scores the renders of the refinement's polish
-(:mod:`pfs_cli.refine`). It is trained to rank renders of the mesh at the true rotation above renders a few
+(:mod:`pfs_cli.predict.refine`). It is trained to rank renders of the mesh at the true rotation above renders a few
 degrees off and above the azimuth flip, for queries composed as in training (benchmarks/trials.md, session 11).
 
 ``train_comparator(config)`` writes a run folder::
@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pfs_cli.io import write_atomic
+from pfs_cli.io import write_npz_atomic
 from pfs_cli.errors import PfsError
 from pfs_cli.pose import axis_angle_to_rotation
 
@@ -121,7 +121,7 @@ class _TupleMaker:
 
         from pfs_cli.data.corpora import load_manifests
         from pfs_cli.data.dataset import AugmentConfig, SampleDataset, cache_items
-        from pfs_cli.refine import RefineConfig, Refiner
+        from pfs_cli.predict.refine import RefineConfig, Refiner
         from pfs_cli.render import Renderer
         from pfs_cli.weights import load_weights
 
@@ -150,7 +150,7 @@ class _TupleMaker:
 
         from pfs_cli.mesh import load_mesh
         from pfs_cli.pose import Viewpoint, viewpoint_to_rotation
-        from pfs_cli.refine import flipped
+        from pfs_cli.predict.refine import flipped
 
         ds = self.ds
         # in mesh order, so that each mesh is loaded once per chunk
@@ -186,7 +186,7 @@ def _chunk_task(cfg_dict: dict, split: str, keys: list[int], path: str) -> dict:
         maker = _MAKERS[key] = _TupleMaker(cfg, split)
     t0 = time.time()
     arrays = maker.make(keys)
-    write_atomic(path, lambda f: np.savez(f, **arrays), mode="wb")
+    write_npz_atomic(path, arrays, compressed=False)
     return {"chunk": Path(path).name, "tuples": len(keys), "seconds": round(time.time() - t0, 1)}
 
 

@@ -5,13 +5,12 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 
-from pfs_cli.io import append_jsonl, torch_save_atomic, write_atomic, write_text_atomic
+from pfs_cli.io import append_jsonl, copy_atomic, torch_save_atomic, write_text_atomic
 
 from .comparator import RENDERS_PER_TUPLE, ComparatorConfig, ComparatorTrainError, make_tuples
 
@@ -37,10 +36,10 @@ CHECKPOINT_KEYS = ("epoch", "top", "opt", "log_scale", "rng", "best", "history")
 def read_checkpoint(path: Path) -> dict:
     """A comparator run's ``checkpoint.pt``: tensors, numbers, strings and containers only.
 
-    Loaded with ``weights_only=True`` (:func:`pfs_cli.weights.load_tensor_file`): a file holding
+    Loaded with ``weights_only=True`` (:func:`pfs_cli.weight_files.load_tensor_file`): a file holding
     any other Python object is refused with one line naming it, and nothing in it runs.
     """
-    from pfs_cli.weights import load_tensor_file
+    from pfs_cli.weight_files import load_tensor_file
 
     ck = load_tensor_file(path)
     if not isinstance(ck, dict) or not set(CHECKPOINT_KEYS) <= set(ck):
@@ -168,7 +167,7 @@ def fine_tune(cfg: ComparatorConfig, train_files, val_files, log=print):
 
 def _check_setup(cfg: ComparatorConfig):
     from pfs_cli.data.dataset import cache_items
-    from pfs_cli.refine import can_refine
+    from pfs_cli.predict.refine import can_refine
     from pfs_cli.weights import WeightsError, load_weights, resolve_weights
 
     try:
@@ -190,14 +189,6 @@ def _check_setup(cfg: ComparatorConfig):
             raise ComparatorTrainError(f"{cfg.cache_dir}: no cached meshes of the '{split}' split of the "
                                        "manifests; the comparator needs both training and validation meshes")
     return src
-
-
-def _copy_atomic(src: Path, dst: Path):
-    def write(f):
-        with open(src, "rb") as s:
-            shutil.copyfileobj(s, f)
-
-    write_atomic(dst, write, mode="wb")
 
 
 def train_comparator(cfg: ComparatorConfig, log=print) -> dict:
@@ -224,7 +215,7 @@ def train_comparator(cfg: ComparatorConfig, log=print) -> dict:
     comp, summary = fine_tune(cfg, train_files, val_files, log)
     # the weight set: a copy of the network and its manifest, the comparator beside it
     out = run / "weights" / src.name
-    _copy_atomic(src, out)
+    copy_atomic(src, out)
     manifest = read_manifest(src)
     manifest.pop(COMPARATOR_KEY, None)
     write_text_atomic(manifest_path(out), json.dumps(manifest, indent=2) + "\n")

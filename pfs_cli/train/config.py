@@ -22,7 +22,7 @@ class TrainError(PfsError):
 class TrainConfig:
     """Everything a training run depends on (saved as config.json in the run folder)."""
 
-    # Sample cache folder (built by pfs_cli.data.cache.build_cache). Required: train() refuses "".
+    # Sample cache folder (built by pfs_cli.data.cache_build.build_cache). Required: train() refuses "".
     cache_dir: str = ""
     # More caches of the same meshes and view grid (other seeds / query renders) whose train-split meshes
     # are added to the training items: more distinct queries per mesh. Validation uses cache_dir only.

@@ -37,7 +37,7 @@ def init_model_from(model, path: str, image_encoder_from_views: bool = False) ->
     p = Path(path)
     if not p.is_file():
         raise TrainError(f"init_from {path}: no such file (a run's checkpoint.pt or a weights .pt)")
-    from pfs_cli.weights import WeightsError, load_tensor_file
+    from pfs_cli.weight_files import WeightsError, load_tensor_file
 
     try:
         obj = load_tensor_file(p)  # refuses Python objects (never unpickled)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pfs_cli.io import append_jsonl, torch_save_atomic
+from pfs_cli.io import append_jsonl, torch_save_atomic, write_text_atomic
 from pfs_cli.views import view_targets
 
 from .config import TrainConfig, TrainError, check_folders, check_stage_options
@@ -116,7 +116,7 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
     if resume:
         if not ckpt_path.exists():
             raise TrainError(f"{ckpt_path}: no checkpoint to resume from; start without --resume")
-        from pfs_cli.weights import load_tensor_file
+        from pfs_cli.weight_files import load_tensor_file
 
         ck = load_tensor_file(ckpt_path, map_location=device)  # refuses Python objects, one line naming the file
         if not isinstance(ck, dict) or not {"config", "model", "optimizer", "step"} <= set(ck):
@@ -133,8 +133,8 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
     elif ckpt_path.exists():
         raise TrainError(f"{run}: holds a run already; pass resume=True (--resume) or use a new run folder")
     if rank == 0:
-        (run / "config.json").write_text(json.dumps({"train": cfg.to_dict(), "model": mcfg.to_dict(),
-                                                     "world_size": world}, indent=1))
+        write_text_atomic(run / "config.json", json.dumps({"train": cfg.to_dict(), "model": mcfg.to_dict(),
+                                                           "world_size": world}, indent=1))
     net = torch.nn.parallel.DistributedDataParallel(model) if ddp else model
 
     from torch.utils.data import DataLoader
@@ -256,7 +256,7 @@ def train(config: TrainConfig, resume: bool = False) -> dict:
         weights = str(export_run_weights(model, cfg, summary))
     summary["weights"] = weights
     if rank == 0:
-        (run / "metrics.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "losses"}, indent=1))
+        write_text_atomic(run / "metrics.json", json.dumps({k: v for k, v in summary.items() if k != "losses"}, indent=1))
     if ddp:
         torch.distributed.barrier()
     return summary

@@ -13,7 +13,7 @@ def evaluate_batches(model, batches, device, bf16: bool) -> dict:
     """Acc_pi/6 and MedErr (deg) of ``model`` on an iterable of collated batches; also per-sample errors."""
     import torch
 
-    from pfs_cli.evaluate import acc_pi6, median_error
+    from pfs_cli.evaluate.metrics import acc_pi6, median_error
     from pfs_cli.model import autocast_context, decode_viewpoints
     from pfs_cli.pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
 

@@ -26,9 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera import Intrinsics, mask_to_bbox, network_crop_box
-from .placement import depth_from_box
-from .pose import (Viewpoint, angle_to_rotation_x, angle_to_rotation_y, angle_to_rotation_z, geodesic_error_deg,
+from ..camera import Intrinsics, depth_from_box, mask_to_bbox, network_crop_box
+from ..pose import (Viewpoint, angle_to_rotation_x, angle_to_rotation_y, angle_to_rotation_z, geodesic_error_deg,
                    rotation_to_viewpoint, viewpoint_to_rotation)
 
 
@@ -120,7 +119,7 @@ def flipped(vp: Viewpoint) -> Viewpoint:
 
 
 def distance_from_box(bbox_xywh, intrinsics: Intrinsics | None, default: float) -> float:
-    """The refinement's camera distance in radii: :func:`pfs_cli.placement.depth_from_box` (the unit
+    """The refinement's camera distance in radii: :func:`pfs_cli.camera.depth_from_box` (the unit
     bounding sphere spans the box's longer side; an over-estimate by the share of the sphere the object
     does not fill, harmless for the perspective) clipped to [1.5, 200], or ``default`` without intrinsics."""
     if intrinsics is None:
@@ -150,7 +149,7 @@ class Refiner:
         import torch
         from PIL import Image
 
-        from .images import resize_and_pad
+        from ..images import resize_and_pad
 
         rs = self.cfg.render_px
         out = []

@@ -11,7 +11,8 @@ in-plane rotation) and stores them, so the set stays fixed even if the Dataset c
     <out>/testset.npz          images (N, H, W, 3) uint8, angles_deg (N, 3), item (N,), ids, categories
     <out>/testset.json         how it was made (seed, meshes, counts)
 
-Evaluate: :func:`evaluate_synthetic` runs weights on it and writes ``report.json`` and
+Evaluate: :func:`evaluate_synthetic` runs weights on it (a :class:`pfs_cli.predict.Predictor` through
+the evaluation runner, :mod:`pfs_cli.evaluate.runner`) and writes ``report.json`` and
 ``report.md``: Acc_pi/6 (% of samples with geodesic rotation error < 30 deg) and MedErr (deg)
 per category, their mean over categories, and over all samples.
 """
@@ -25,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import PfsError
+from ..errors import PfsError
+from ..io import write_npz_atomic, write_text_atomic
 
 TESTSET_VERSION = 1
 
@@ -47,9 +49,10 @@ def build_synthetic_testset(manifests, out_dir: str | os.PathLike, queries_per_m
     perspective of most real photos."""
     from pfs_cli.model import ModelConfig
 
-    from .data.cache import CacheConfig, build_cache
-    from .data.corpora import Manifest, load_manifests, write_manifest
-    from .data.dataset import AugmentConfig, SampleDataset, cache_items
+    from ..data.cache import CacheConfig
+    from ..data.cache_build import build_cache
+    from ..data.corpora import Manifest, load_manifests, write_manifest
+    from ..data.dataset import AugmentConfig, SampleDataset, cache_items
 
     out = Path(out_dir)
     entries = [e for e in load_manifests(manifests) if e.split in splits]
@@ -82,22 +85,19 @@ def build_synthetic_testset(manifests, out_dir: str | os.PathLike, queries_per_m
                 item_idx.append(i)
     ids = np.array([it.id for it in items])
     cats = np.array([it.category for it in items])
-    tmp = out / f".testset.npz.tmp{os.getpid()}"
-    with open(tmp, "wb") as f:
-        np.savez_compressed(f, images=np.stack(images), angles_deg=np.stack(angles).astype(np.float32),
-                            item=np.array(item_idx, np.int64), ids=ids, categories=cats)
-    os.replace(tmp, out / "testset.npz")
+    write_npz_atomic(out / "testset.npz", {"images": np.stack(images), "angles_deg": np.stack(angles).astype(np.float32),
+                                           "item": np.array(item_idx, np.int64), "ids": ids, "categories": cats})
     info = {"version": TESTSET_VERSION, "seed": seed, "n_samples": len(images), "n_meshes": len(items),
             "image_size_px": image_size_px, "view_size_px": view_size_px, "queries_per_mesh": queries_per_mesh,
             "distance_radii": list(cc.distance),
             "categories": {c: int((cats[np.array(item_idx)] == c).sum()) for c in sorted(set(cats))},
             "failed": rep.failed, "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
-    (out / "testset.json").write_text(json.dumps(info, indent=1))
+    write_text_atomic(out / "testset.json", json.dumps(info, indent=1))
     return info
 
 
 def _default_distance() -> tuple[float, float]:
-    from .data.cache import CacheConfig
+    from ..data.cache import CacheConfig
 
     return CacheConfig().distance
 
@@ -105,15 +105,20 @@ def _default_distance() -> tuple[float, float]:
 def _load_testset(testset_dir: Path):
     p = testset_dir / "testset.npz"
     if not p.exists():
-        raise SyntheticTestsetError(f"{testset_dir}: no testset.npz; build it first (`pfs eval synthetic --build`)")
+        raise SyntheticTestsetError(f"{testset_dir}: no testset.npz; build it first (`pfs data build-testset`)")
     z = np.load(p, allow_pickle=False)
     return {k: z[k] for k in z.files}
 
 
 def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
                        batch_size: int = 32, device: str = "cpu", bf16: bool = False, limit: int | None = None,
-                       random_shape: bool = False, tta: bool = False, refine: bool = False) -> dict:
+                       random_shape: bool = False, tta: bool | list | tuple = False, refine: bool = False) -> dict:
     """Run ``weights`` (a name, a path, or a PoseNet) on the test set; write report.json / report.md.
+
+    The samples are the set's query crops, already at the crop size (resized to the weights' input size
+    if it differs), predicted by a :class:`pfs_cli.predict.Predictor` (:meth:`~pfs_cli.predict.Predictor.predict_crops`,
+    ``batch_size`` crops per forward pass) with each mesh's embedding made from the views cached with
+    the set (:meth:`~pfs_cli.predict.Predictor.embed_inputs`; the points for encoder 'pc'), not re-rendered.
 
     ``random_shape``: give every sample the shape of ANOTHER test mesh (a fixed derangement of the
     meshes, seed 0): the gap to the true-shape result is what the shape input adds.
@@ -121,9 +126,10 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     :data:`pfs_cli.model.decode.TTA_TRANSFORMS` (8 forward passes per sample; encoder 'mv'
     only, ignored for the others, and the report's ``tta`` says which was done), or over an
     explicit list of ``(shift_deg, flip)`` transforms (``tta_transforms`` in the report).
-    ``refine``: render-and-compare refinement of each viewpoint (:mod:`pfs_cli.refine`) with the
+    ``refine``: render-and-compare refinement of each viewpoint (:mod:`pfs_cli.predict.refine`) with the
     sample's mesh (the other mesh with ``random_shape``), for models that have the match encoder;
-    the report's ``refine`` says whether it ran.
+    the report's ``refine`` says whether it ran. Without a box or intrinsics, its camera distance is
+    the refinement's default.
 
     Returns the report dict: ``overall`` {acc_pi6, median_err_deg, n}, ``per_category``
     {cat: {...}}, ``mean_over_categories`` {acc_pi6, median_err_deg}, weights id, test set info,
@@ -131,28 +137,19 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     """
     import torch
 
-    from pfs_cli.evaluate import acc_pi6, median_error
-    from pfs_cli.model import PoseNet, autocast_context, decode_viewpoints
-    from pfs_cli.model.decode import TTA_TRANSFORMS
-    from pfs_cli.pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
-
-    from .data.cache import load_cache_config
-    from .views import select_views
-    from .refine import ALTERNATIVES_CONSIDERED, Refiner, can_refine
+    from ..data.cache import load_cache_config
+    from ..pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
+    from ..predict.predictor import Predictor
+    from .metrics import acc_pi6, median_error
+    from .runner import Method, Sample, run
 
     tdir = Path(testset_dir)
     ts = _load_testset(tdir)
     info = json.loads((tdir / "testset.json").read_text())
-    comparator = None
-    if isinstance(weights, PoseNet):
-        model, wid = weights, {"name": "in-memory model", "sha256": None}
-    else:
-        from pfs_cli.weights import load_weights
-
-        lw = load_weights(weights, device=device)
-        model, wid, comparator = lw.model, lw.id.as_dict(), lw.comparator
-    model = model.to(device).eval()
-    mc = model.config
+    predictor = Predictor(weights, device=device, bf16=bf16, batch_size=batch_size, refine=refine,
+                          tta=tta if isinstance(tta, (list, tuple)) else bool(tta), channels_last=False)
+    wid = {k: predictor.weights_id[k] for k in ("name", "sha256")}
+    mc = predictor.config
     cc = load_cache_config(tdir / "cache")
     if mc.encoder == "mv" and mc.view_size_px != cc.view_size_px:
         raise SyntheticTestsetError(f"the weights want {mc.view_size_px} px views, the test set has {cc.view_size_px}: "
@@ -169,80 +166,59 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     if random_shape and len(items) > 1:
         shift = int(np.random.default_rng(0).integers(1, len(items)))
         shape_of = {it: items[(k + shift) % len(items)] for k, it in enumerate(items)}
-
-    if isinstance(tta, (list, tuple)):  # an explicit set of (shift_deg, flip) transforms
-        transforms = tuple((float(sh), bool(fl)) for sh, fl in tta) or ((0.0, False),)
-    else:
-        transforms = TTA_TRANSFORMS if tta else ((0.0, False),)
-    if mc.encoder != "mv":  # the shape transforms act on views
-        transforms = ((0.0, False),)
-    tta = len(transforms) > 1
-
-    features: dict[tuple, torch.Tensor] = {}  # (mesh, shift, flip) -> shape feature: each encoded once
-
-    def shape_feature(it: int, shift_deg: float, flip: bool):
-        key = (it, shift_deg, flip)
-        if key not in features:
-            path = tdir / "cache" / "samples" / f"{ts['ids'][it]}.npz"
-            with np.load(path, allow_pickle=False) as z:
-                if mc.encoder == "mv":
-                    v = select_views(z["views"], cc.view_az_step_deg, cc.view_elevations_deg, mc.view_azimuths_deg,
-                                     mc.view_elevations_deg, int(round(shift_deg / cc.view_az_step_deg)), flip)
-                    x = np.repeat(v[:, None], 3, axis=1).astype(np.float32) / 255.0
-                else:
-                    pts = z["points"].astype(np.float32)
-                    sel = np.random.default_rng(it).choice(len(pts), mc.n_points, replace=len(pts) < mc.n_points)
-                    x = np.ascontiguousarray(pts[sel].T)
-            with autocast_context(device, bf16):
-                features[key] = model.encode_shape(torch.as_tensor(x)[None].to(device))[0]
-        return features[key]
-
-    def shape_input(idx, shift_deg=0.0, flip=False):
-        if mc.encoder == "none":
-            return None
-        return torch.stack([shape_feature(shape_of[int(ts["item"][i])], shift_deg, flip) for i in idx])
-
-    refiner, meshes = None, {}
-    if refine and can_refine(mc):
-        from .render import Renderer
-
-        refiner = Refiner(model, Renderer(), device=device, autocast=lambda: autocast_context(device, bf16),
-                          comparator=comparator)
+    if predictor.refine:
         entries = {e["id"]: e for e in json.loads((tdir / "testset_manifest.json").read_text())["entries"]}
+    embeddings: dict = {}  # mesh index -> its embedding (with refinement, it holds the mesh: those of one batch)
 
-    def mesh_of(it: int):
-        from .mesh import load_mesh
+    def embedding(it: int):
+        if it not in embeddings:
+            mesh = None
+            if predictor.refine:
+                from ..mesh import load_mesh
 
-        if it not in meshes:
-            e = entries[str(ts["ids"][it])]
-            meshes.clear()  # samples come in mesh order: keep one
-            refiner.renderer.close()
-            meshes[it] = load_mesh(e["path"], up=e["up"])
-        return meshes[it]
+                e = entries[str(ts["ids"][it])]
+                mesh = load_mesh(e["path"], up=e["up"])
+            if mc.encoder == "none":
+                embeddings[it] = predictor.embed_inputs(mesh)
+            else:
+                with np.load(tdir / "cache" / "samples" / f"{ts['ids'][it]}.npz", allow_pickle=False) as z:
+                    if mc.encoder == "mv":
+                        embeddings[it] = predictor.embed_inputs(mesh, view_grid=z["views"],
+                                                                view_az_step_deg=cc.view_az_step_deg,
+                                                                view_elevations_deg=cc.view_elevations_deg)
+                    else:
+                        pts = z["points"].astype(np.float32)
+                        sel = np.random.default_rng(it).choice(len(pts), mc.n_points, replace=len(pts) < mc.n_points)
+                        embeddings[it] = predictor.embed_inputs(mesh, points=pts[sel])
+        return embeddings[it]
 
-    errs, preds, network_preds, starts = [], [], [], []
-    t0 = time.perf_counter()
-    with torch.no_grad():
+    def batches():
         for s in range(0, n, batch_size):
             idx = list(range(s, min(n, s + batch_size)))
             imgs = torch.as_tensor(ts["images"][idx].transpose(0, 3, 1, 2).astype(np.float32) / 255.0).to(device)
             if mc.image_size_px != imgs.shape[-1]:
                 imgs = torch.nn.functional.interpolate(imgs, size=(mc.image_size_px,) * 2, mode="bilinear",
                                                        antialias=True, align_corners=False)
-            with autocast_context(device, bf16):
-                out = model.forward_tta(imgs, [shape_input(idx, sh, fl) for sh, fl in transforms], transforms)
-            dec = decode_viewpoints(out, mc, top_k=ALTERNATIVES_CONSIDERED if refiner is not None else 1)
-            for j, (pred, gt) in enumerate(zip(dec.angles_deg, ts["angles_deg"][idx])):
-                network_preds.append([float(x) for x in pred])
-                if refiner is not None:
-                    r = refiner.refine_decoded(mesh_of(shape_of[int(ts["item"][idx[j]])]), imgs[j].float().cpu(), dec, j)
-                    starts.append(r.start)
-                    v = r.viewpoint
-                    pred = (v.azimuth_deg, v.elevation_deg, v.inplane_deg)
-                preds.append([float(x) for x in pred])
-                errs.append(geodesic_error_deg(viewpoint_to_rotation(Viewpoint(*pred)),
-                                               viewpoint_to_rotation(Viewpoint(*(float(x) for x in gt)))))
-    errs = np.asarray(errs)
+            if predictor.refine:  # let go of the meshes no longer needed (samples come in mesh order)
+                needed = {shape_of[int(ts["item"][i])] for i in idx}
+                for it in [k for k in embeddings if k not in needed]:
+                    predictor.renderer.forget(embeddings.pop(it).mesh)
+            yield [Sample(i, imgs[j], None, ts["angles_deg"][i], int(ts["item"][i])) for j, i in enumerate(idx)]
+
+    def score(sample: Sample, est, _shape) -> dict:
+        vp, r = est.viewpoint, est.refinement
+        pred = [float(vp.azimuth_deg), float(vp.elevation_deg), float(vp.inplane_deg)]
+        network = pred if r is None else [float(r["network_viewpoint"][k]) for k in ("azimuth", "elevation", "inplane")]
+        err = geodesic_error_deg(viewpoint_to_rotation(Viewpoint(*pred)),
+                                 viewpoint_to_rotation(Viewpoint(*(float(x) for x in sample.truth))))
+        return {"pred_deg": pred, "network_pred_deg": network, "refine_start": None if r is None else r["start"],
+                "err_deg": float(err)}
+
+    t0 = time.perf_counter()
+    method = Method("pfs", predictor, embedding, shape_of=lambda s: shape_of[s.shape])
+    res = run([method], batches(), score, top_k=1)
+    recs = [res.records["pfs"][i] for i in range(n)]
+    errs = np.asarray([r["err_deg"] for r in recs])
     cats = ts["categories"][ts["item"][:n]]
     per = {}
     for c in sorted(set(cats)):
@@ -251,11 +227,11 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     report = {
         "weights": wid,
         "random_shape": bool(random_shape),
-        "tta": bool(tta),
-        "tta_transforms": [list(t) for t in transforms],
-        "refine": refiner is not None,
+        "tta": predictor.tta,
+        "tta_transforms": [list(t) for t in predictor.transforms],
+        "refine": predictor.refine,
         # the refinement's polish comparator (its sha256), or None: the match features alone
-        "refine_comparator_sha256": lw.comparator_sha256 if refiner is not None and comparator is not None else None,
+        "refine_comparator_sha256": predictor.comparator_sha256 if predictor.refine else None,
         "model_config": mc.to_dict(),
         "testset": {"dir": str(tdir), **{k: info[k] for k in ("seed", "n_samples", "n_meshes", "created")},
                     # sets built before the field existed used the default (a light import: no GL)
@@ -267,9 +243,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         "seconds": time.perf_counter() - t0,
         # One record per sample, in test-set order: what was predicted against the truth (degrees).
         "samples": [{"index": i, "mesh": str(ts["ids"][int(ts["item"][i])]), "category": str(cats[i]),
-                     "true_deg": [float(x) for x in ts["angles_deg"][i]], "pred_deg": preds[i],
-                     "network_pred_deg": network_preds[i], "refine_start": starts[i] if starts else None,
-                     "err_deg": float(errs[i])} for i in range(n)],
+                     "true_deg": [float(x) for x in ts["angles_deg"][i]], **recs[i]} for i in range(n)],
     }
     if out_dir is not None:
         from .report import write_report

@@ -19,7 +19,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .errors import PfsError
+from ..errors import PfsError
 
 BoxSource = str  # "given" | "alpha" | "full-image" | "file:<name>"
 
@@ -60,8 +60,8 @@ def choose_box(img, bbox_xywh=None, source: BoxSource = "given") -> tuple[tuple,
 
     Validated against the image (:func:`pfs_cli.camera.validate_bbox`): a box outside it is a PfsError.
     """
-    from .camera import validate_bbox
-    from .images import alpha_bbox
+    from ..camera import validate_bbox
+    from ..images import alpha_bbox
 
     if bbox_xywh is None:
         source = "full-image"
@@ -79,7 +79,7 @@ def prepare_image(image, name: str | None = None, bbox_xywh=None, bbox_source: B
 
     ``intrinsics_for``: a function ``(width, height) -> Intrinsics``, or None.
     """
-    from .images import load_image
+    from ..images import load_image
 
     t0 = time.perf_counter()
     if isinstance(image, (str, os.PathLike)):
@@ -101,8 +101,8 @@ class PoseEstimator:
 
     def __init__(self, weights: str | None = None, *, tta: bool = True, tta_passes: int = 8, refine: bool = True,
                  bf16: bool = False, batch_size: int = 32, device: str = "cpu"):
-        from .model.decode import TTA_PASS_COUNTS
-        from .predict import Predictor
+        from ..model.decode import TTA_PASS_COUNTS
+        from .predictor import Predictor
 
         if tta_passes not in TTA_PASS_COUNTS:
             raise PfsError(f"--tta-passes {tta_passes}: must be one of {', '.join(map(str, TTA_PASS_COUNTS))}")
@@ -119,8 +119,8 @@ class PoseEstimator:
     def open_shape(self, path: str | os.PathLike, up: str = "y") -> Shape:
         """Open a mesh file or an ``.npz`` embedding without embedding yet (a mesh is loaded and hashed;
         an embedding is validated against these weights). ``up`` is the mesh file's up axis."""
-        from .embedding import is_embedding_path, load_embedding
-        from .mesh import load_mesh
+        from ..embedding import is_embedding_path, load_embedding
+        from ..mesh import load_mesh
 
         if is_embedding_path(path):
             emb = load_embedding(path)
@@ -139,7 +139,7 @@ class PoseEstimator:
 
     def shape(self, mesh_or_embedding, up: str = "y") -> Shape:
         """A path, a loaded Mesh or a ShapeEmbedding -> an embedded :class:`Shape`."""
-        from .embedding import ShapeEmbedding
+        from ..embedding import ShapeEmbedding
 
         if isinstance(mesh_or_embedding, Shape):
             return self.embed(mesh_or_embedding)
@@ -168,7 +168,7 @@ class PoseEstimator:
     def estimate_batch(self, inputs: list[ImageInput], shape: Shape, top_k: int = 3,
                        overlay_dir: str | os.PathLike | None = None) -> list[tuple[dict, str | None]]:
         """Records of prepared images, in order, each with the overlay's error line (None if fine or not asked)."""
-        from .predict import pose_record
+        from .record import pose_record
 
         if top_k < 1:
             raise PfsError(f"--top-k {top_k}: must be at least 1")
@@ -209,9 +209,9 @@ class PoseEstimator:
 
     def draw_overlay(self, shape: Shape, x: ImageInput, est, path) -> None:
         """The mesh drawn in the estimated pose over the photo, written atomically to ``path``."""
-        from .images import save_image_atomic
-        from .overlay import draw_overlay
-        from .placement import assumed_intrinsics, place_in_box
+        from ..camera import assumed_intrinsics, place_in_box
+        from ..images import save_image_atomic
+        from ..overlay import draw_overlay
 
         mesh = self.mesh_of(shape)
         if mesh is None:

@@ -4,8 +4,11 @@
 and predicts batches of crops (:meth:`Predictor.predict`). The network's viewpoint is
 allocentric (seen along the ray through the box centre); with intrinsics it is turned
 into the egocentric ``R_obj2cam`` and a translation is fitted to the box
-(:func:`pfs_cli.placement.place_in_box`). Poses are reported in the mesh FILE's frame
-and units (see :mod:`pfs_cli.mesh`). Records: :func:`pose_record`, docs/OUTPUT.md.
+(:func:`pfs_cli.camera.place_in_box`). Poses are reported in the mesh FILE's frame
+and units (see :mod:`pfs_cli.mesh`). Records: :func:`pfs_cli.predict.record.pose_record`, docs/OUTPUT.md.
+For evaluations (:mod:`pfs_cli.evaluate.runner`): :meth:`Predictor.embed_inputs` embeds given views
+(a cache's) instead of renders, and :meth:`Predictor.predict_crops` predicts crops that are already the
+network's input, one embedding per crop.
 """
 
 from __future__ import annotations
@@ -14,20 +17,15 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
-from .camera import (Intrinsics, allocentric_to_egocentric, bbox_center, network_crop_box, ray_direction,
-                     translation_on_ray)
-from .embedding import EmbeddingError, ShapeEmbedding, embedding_meta
-from .errors import PfsError
-from .images import resize_and_pad
-from .pose import CONVENTION_ID, Viewpoint, viewpoint_to_rotation
-from .placement import depth_from_box
+from ..camera import (allocentric_to_egocentric, bbox_center, depth_from_box, network_crop_box, place_in_box,
+                      ray_direction, translation_on_ray)
+from ..embedding import EmbeddingError, ShapeEmbedding, embedding_meta
+from ..images import resize_and_pad
+from ..pose import Viewpoint, viewpoint_to_rotation
 from .refine import ALTERNATIVES_CONSIDERED, Refiner, can_refine, distance_from_box
-
-RECORD_SCHEMA = "pfs-pose/1"
 
 
 @dataclass
@@ -44,7 +42,7 @@ class PoseEstimate:
     bbox: tuple  # (x, y, w, h) used for the crop
     R_norm2cam: np.ndarray = field(repr=False, default=None)  # for drawing: pose of the norm mesh
     t_norm2cam: np.ndarray | None = field(repr=False, default=None)  # norm units
-    # render-and-compare refinement (pfs_cli.refine), or None when it did not run: the network's own
+    # render-and-compare refinement (pfs_cli.predict.refine), or None when it did not run: the network's own
     # viewpoint, which start won, the match scores and the renders spent
     refinement: dict | None = None
 
@@ -62,17 +60,30 @@ def tta_grid_step_deg(view_azimuths_deg, shifts_deg) -> int:
 class Predictor:
     """Weights loaded once; ``embed_mesh`` then ``predict`` as often as needed."""
 
-    def __init__(self, weights: str | None = None, device: str = "cpu", bf16: bool = False, batch_size: int = 32,
-                 tta: bool | int = True, refine: bool = True):
-        from .weights import load_weights
+    def __init__(self, weights=None, device: str = "cpu", bf16: bool = False, batch_size: int = 32,
+                 tta: bool | int | tuple | list = True, refine: bool = True, channels_last: bool = True):
+        """``weights``: a name or path (:func:`pfs_cli.weights.load_weights`), or an in-memory PoseNet (tests,
+        benchmarks: no file, no comparator; put in eval mode, and with ``channels_last`` in that format, in place).
+        ``channels_last``: run the networks in that memory format (faster convolutions on CPU); the results
+        differ from the default format's in the last bits (1e-6 deg), so the synthetic evaluation, whose
+        recorded numbers were made in the default format, turns it off."""
+        from ..model import PoseNet
+        from ..weights import LoadedWeights, load_weights
 
         t0 = time.perf_counter()
-        lw = load_weights(weights, device=device)
+        if isinstance(weights, PoseNet):
+            manifest = {"name": "in-memory model", "sha256": None, "provenance": {"kind": "in-memory"}}
+            lw = LoadedWeights(weights.to(device).eval(), weights.config, manifest, None)
+        else:
+            lw = load_weights(weights, device=device)
         import torch
 
-        self.model, self.config, self.device = lw.model.to(memory_format=torch.channels_last), lw.config, device
+        def fmt(net):
+            return net.to(memory_format=torch.channels_last) if channels_last else net
+
+        self.model, self.config, self.device = fmt(lw.model), lw.config, device
         # the refinement's fine-tuned comparator, if the weights name one
-        self.comparator = None if lw.comparator is None else lw.comparator.to(memory_format=torch.channels_last)
+        self.comparator = None if lw.comparator is None else fmt(lw.comparator)
         self.comparator_sha256 = lw.comparator_sha256
         prov = lw.manifest.get("provenance", {}) or {}
         self.weights_id = {**lw.id.as_dict(), "kind": str(prov.get("kind", "unknown"))}
@@ -81,16 +92,21 @@ class Predictor:
         self.batch_size = int(batch_size)
         # Test-time augmentation (encoder 'mv'): the shape embedded under the azimuth shifts and mirrors of
         # pfs_cli.model.decode.tta_transforms; predict averages the passes (benchmarks/accuracy.md).
-        # ``tta``: True = 8 passes, False = 1, or a pass count (1, 2, 4, 8).
-        from .model.decode import tta_transforms
+        # ``tta``: True = 8 passes, False = 1, a pass count (1, 2, 4, 8), or a list of (shift_deg, flip).
+        from ..model.decode import tta_transforms
 
-        passes = 8 if tta is True else 1 if tta is False else int(tta)
-        self.tta_passes = passes if self.config.encoder == "mv" else 1
-        # the (shift_deg, flip) transforms of these passes, row 0 the plain shape; a bad count fails here
-        self.transforms = tta_transforms(passes)[: self.tta_passes]
+        if isinstance(tta, (list, tuple)):  # explicit transforms (benchmarks/tta_variants.py)
+            transforms = tuple((float(sh), bool(fl)) for sh, fl in tta) or ((0.0, False),)
+            if transforms[0] != (0.0, False):
+                raise ValueError(f"the first test-time transform must be the plain shape (0, False), got {tta[0]}")
+        else:  # a bad count fails here
+            transforms = tta_transforms(8 if tta is True else 1 if tta is False else int(tta))
+        self.tta_passes = len(transforms) if self.config.encoder == "mv" else 1
+        # the (shift_deg, flip) transforms of these passes, row 0 the plain shape
+        self.transforms = transforms[: self.tta_passes]
         self.tta = self.tta_passes > 1
         self._renderer = None
-        # Render-and-compare refinement of each viewpoint (pfs_cli.refine): on by default for the models
+        # Render-and-compare refinement of each viewpoint (pfs_cli.predict.refine): on by default for the models
         # that have the spatial match encoder it scores with; it needs the mesh (kept in memory, or
         # reloaded from an embedding's recorded path).
         self.refine = bool(refine) and can_refine(self.config)
@@ -100,7 +116,7 @@ class Predictor:
     @property
     def renderer(self):
         if self._renderer is None:
-            from .render import Renderer
+            from ..render import Renderer
 
             self._renderer = Renderer()
         return self._renderer
@@ -118,18 +134,55 @@ class Predictor:
         import torch
 
         cfg = self.config
-        feature = None
-        meta = embedding_meta(mesh, self.weights_id, cfg)
+        x = None
         if cfg.encoder == "mv" and self.tta:
-            transforms = self.transforms
-            x = self._tta_views(mesh, transforms)
-            meta["tta"] = [[s, f] for s, f in transforms]
+            x = self._tta_views(mesh, self.transforms)
         elif cfg.encoder == "mv":
             vps = [Viewpoint(a, e, 0.0) for a, e in zip(cfg.view_azimuths_deg, cfg.view_elevations_deg)]
             views = self.renderer.render_view_list(mesh, vps, cfg.view_size_px, style="grey", tight=True)
             x = torch.from_numpy(views).permute(0, 3, 1, 2).float().div_(255.0).contiguous().unsqueeze(0)
         elif cfg.encoder == "pc":
             x = torch.from_numpy(mesh.sample_points(cfg.n_points, seed=0).T.copy()).unsqueeze(0)
+        return self._embed(x, mesh)
+
+    def embed_inputs(self, mesh=None, *, view_grid=None, view_az_step_deg: float | None = None,
+                     view_elevations_deg=None, points=None) -> ShapeEmbedding:
+        """Like :meth:`embed_mesh`, from given shape inputs instead of renders (an evaluation's cached views).
+
+        ``view_grid`` (encoder 'mv'): uint8 views [E, A, S, S] (grey) or [E, A, S, S, 3], rings of A azimuths
+        ``view_az_step_deg`` apart at each of the E ``view_elevations_deg``; the weights' views under each of
+        this predictor's test-time transforms are selected from it (:func:`pfs_cli.views.select_views`).
+        ``points`` (encoder 'pc'): surface points [N, 3] of the normalised mesh. Encoder 'none': neither.
+        ``mesh``: the Mesh, when known (refinement and placement need it); without it the embedding names
+        no mesh file and poses stay in the normalised frame (:func:`pfs_cli.embedding.embedding_meta`)."""
+        import torch
+
+        cfg = self.config
+        x = None
+        if cfg.encoder == "mv":
+            if view_grid is None or view_az_step_deg is None or view_elevations_deg is None:
+                raise ValueError("encoder 'mv' needs view_grid, view_az_step_deg and view_elevations_deg")
+            grid = np.asarray(view_grid)
+            if grid.ndim not in (4, 5) or grid.shape[2:4] != (cfg.view_size_px, cfg.view_size_px):
+                raise ValueError(f"view_grid must be [E, A, {cfg.view_size_px}, {cfg.view_size_px}(, 3)], "
+                                 f"got {list(np.shape(view_grid))}")
+            x = self._views_from_grid(grid, float(view_az_step_deg), list(view_elevations_deg), self.transforms)
+        elif cfg.encoder == "pc":
+            if points is None:
+                raise ValueError("encoder 'pc' needs points")
+            x = torch.from_numpy(np.ascontiguousarray(np.asarray(points, dtype=np.float32).T)).unsqueeze(0)
+        return self._embed(x, mesh)
+
+    def _embed(self, x, mesh) -> ShapeEmbedding:
+        """Encode shape inputs ``x`` (views [T, V, 3, S, S], one set per test-time transform; points
+        [1, 3, N]; None for encoder 'none') into the embedding of ``mesh`` (None: of no known mesh)."""
+        import torch
+
+        cfg = self.config
+        feature = None
+        meta = embedding_meta(mesh, self.weights_id, cfg)
+        if cfg.encoder == "mv" and self.tta:
+            meta["tta"] = [[s, f] for s, f in self.transforms]
         if cfg.encoder != "none":
             with torch.inference_mode(), self._autocast():
                 feature = self.model.encode_shape(x.to(self.device)).float().cpu().numpy()
@@ -140,10 +193,6 @@ class Predictor:
         """Views [T, V, 3, S, S] of the shape under each TTA transform, selected from one grid of renders
         (its azimuth step: the largest that holds every view under every shift; 15 deg for shifts of 15,
         30 for shifts 0/30, where the grid has half the renders)."""
-        import torch
-
-        from .views import select_views
-
         cfg = self.config
         step = float(tta_grid_step_deg(cfg.view_azimuths_deg, [s for s, _ in transforms]))
         elevations = sorted(set(cfg.view_elevations_deg))
@@ -151,9 +200,20 @@ class Predictor:
         vps = [Viewpoint(a, e, 0.0) for e in elevations for a in azimuths]
         grid = self.renderer.render_view_list(mesh, vps, cfg.view_size_px, style="grey", tight=True)
         grid = grid.reshape(len(elevations), len(azimuths), *grid.shape[1:])
-        sets = [select_views(grid, step, elevations, cfg.view_azimuths_deg, cfg.view_elevations_deg,
-                             int(round(s / step)), f) for s, f in transforms]
-        return torch.from_numpy(np.stack(sets)).permute(0, 1, 4, 2, 3).float().div_(255.0).contiguous()
+        return self._views_from_grid(grid, step, elevations, transforms)
+
+    def _views_from_grid(self, grid, step: float, elevations, transforms):
+        """Views [T, V, 3, S, S] in [0, 1], the weights' views under each transform, from a grid
+        [E, A, S, S, 3] (or grey [E, A, S, S]) uint8 of ``step``-deg azimuth rings at ``elevations``."""
+        import torch
+
+        from ..views import select_views
+
+        cfg = self.config
+        sets = np.stack([select_views(grid, step, elevations, cfg.view_azimuths_deg, cfg.view_elevations_deg,
+                                      int(round(s / step)), f) for s, f in transforms])
+        sets = np.repeat(sets[..., None], 3, axis=-1) if sets.ndim == 4 else sets  # grey -> 3 channels
+        return torch.from_numpy(sets).permute(0, 1, 4, 2, 3).float().div_(255.0).contiguous()
 
     def check_embedding(self, emb: ShapeEmbedding, source: str | None = None) -> None:
         """Refuse an embedding these weights cannot use: one EmbeddingError naming ``source`` (default: the
@@ -189,7 +249,7 @@ class Predictor:
         held = [(float(s), bool(f)) for s, f in emb.meta.get("tta", [[0.0, False]])]
         used = sum(t in set(self.transforms) for t in held) or 1
         if emb.feature is not None and self.tta_passes > used and ("tta", self.tta_passes) not in emb.warned:
-            from .model.decode import TTA_PASS_COUNTS, tta_transforms
+            from ..model.decode import TTA_PASS_COUNTS, tta_transforms
 
             emb.warned.add(("tta", self.tta_passes))
             instead = (f"--tta-passes {used}" if used > 1 and used in TTA_PASS_COUNTS
@@ -202,8 +262,8 @@ class Predictor:
 
     def mesh_for(self, emb: ShapeEmbedding):
         """The Mesh behind an embedding: kept in memory, or reloaded from its recorded path if unchanged."""
-        if emb.mesh is None:
-            from .mesh import MeshError, load_mesh
+        if emb.mesh is None and emb.meta.get("mesh") is not None:  # (None: made from given views or points)
+            from ..mesh import MeshError, load_mesh
 
             m = emb.meta["mesh"]
             try:
@@ -235,48 +295,101 @@ class Predictor:
         return x.contiguous(memory_format=torch.channels_last)
 
     def _autocast(self):
-        from .model import autocast_context
+        from ..model import autocast_context
 
         return autocast_context(self.device, self.bf16)
 
     def predict(self, images, bboxes_xywh, embedding: ShapeEmbedding, intrinsics=None, top_k: int = 3) -> list[PoseEstimate]:
         """Predict a batch. ``intrinsics``: None, or one :class:`Intrinsics` (or None) per image."""
-        import torch
-
-        from .model import decode_viewpoints
-
         if len(images) != len(bboxes_xywh):
             raise ValueError("one box per image")
         self.check_embedding(embedding)
-        feats = [None]
-        transforms = [(0.0, False)]
-        if embedding.feature is not None:
-            f = torch.from_numpy(np.atleast_2d(embedding.feature)).to(self.device)
-            held = [(float(sh), bool(fl)) for sh, fl in embedding.meta.get("tta", [[0.0, False]])]
-            # the rows of this predictor's passes that the embedding holds (row 0, the plain shape, always)
-            wanted = set(self.transforms)
-            rows = [i for i, t in enumerate(held) if t in wanted] or [0]
-            transforms = [held[i] for i in rows]
-            feats = [f[i] for i in rows]
-        R_orig2canon, _, _ = embedding.mesh_frame
+        feats, transforms = self._shape_features([embedding])
         intrinsics = intrinsics if intrinsics is not None else [None] * len(images)
-        mesh = self.mesh_for(embedding) if self.refine else None
         results = []
         for s in range(0, len(images), self.batch_size):
             x = self.crops(images[s : s + self.batch_size], bboxes_xywh[s : s + self.batch_size]).to(self.device)
-            with torch.inference_mode(), self._autocast():
-                out = self.model.forward_tta(x, feats, transforms)
-            # refinement also starts from the network's alternatives (the joint top-k does not depend on k)
-            dec = decode_viewpoints(out, self.config, top_k=max(top_k, ALTERNATIVES_CONSIDERED) if mesh is not None else top_k)
-            for j in range(len(dec)):
-                i = s + j
-                rec, vp, refinement = dec.record(j), dec.viewpoint(j), None
-                rec["alternatives"] = rec["alternatives"][:top_k]
-                if mesh is not None:
-                    vp, refinement = self._refine(mesh, x[j].float().cpu(), dec, j, bboxes_xywh[i], intrinsics[i])
-                est = self._place(vp, rec, bboxes_xywh[i], intrinsics[i], embedding, R_orig2canon)
-                est.refinement = refinement
-                results.append(est)
+            results += self._predict_batch(x, feats, transforms, [embedding] * len(x), bboxes_xywh[s : s + len(x)],
+                                           intrinsics[s : s + len(x)], top_k)
+        return results
+
+    def predict_crops(self, crops, embeddings, top_k: int = 3) -> list[PoseEstimate]:
+        """Predict crops that are already the network's input (float tensor [B, 3, S, S] in [0, 1], S the
+        weights' ``image_size_px``: an evaluation's pre-cropped queries), skipping :meth:`crops`.
+
+        ``embeddings``: one :class:`ShapeEmbedding`, or one per crop (a batch may mix shapes: it still runs
+        through the network as one batch). Without a box or intrinsics, each estimate is allocentric, its
+        box the whole crop, and a refinement's camera distance the default one."""
+        import torch
+
+        embs = [embeddings] * len(crops) if isinstance(embeddings, ShapeEmbedding) else list(embeddings)
+        if len(embs) != len(crops):
+            raise ValueError(f"one embedding per crop: {len(embs)} embeddings for {len(crops)} crops")
+        size = self.config.image_size_px
+        if crops.dim() != 4 or tuple(crops.shape[1:]) != (3, size, size):
+            raise ValueError(f"crops must be [B, 3, {size}, {size}], got {list(crops.shape)}")
+        for e in {id(e): e for e in embs}.values():
+            self.check_embedding(e)
+        box = (0.0, 0.0, float(size), float(size))
+        results = []
+        for s in range(0, len(crops), self.batch_size):
+            part = embs[s : s + self.batch_size]
+            feats, transforms = self._shape_features(part)
+            # in the channels_last layout, as :meth:`crops` makes them (the results depend on the layout)
+            x = crops[s : s + self.batch_size].to(self.device).contiguous(memory_format=torch.channels_last)
+            results += self._predict_batch(x, feats, transforms, part, [box] * len(x), [None] * len(x), top_k)
+        return results
+
+    def _shape_features(self, embeddings) -> tuple[list, list]:
+        """The network's shape inputs for a batch and their transforms: per test-time pass this predictor runs
+        and the embeddings hold (row 0, the plain shape, always), the feature row [D] of the one embedding
+        (broadcast over the batch), or the rows [B, D] of one embedding per crop; [None] for encoder 'none'."""
+        import torch
+
+        if embeddings[0].feature is None:
+            return [None], [(0.0, False)]
+        rows, transforms = {}, None
+        for e in embeddings:
+            if id(e) in rows:
+                continue
+            f = torch.from_numpy(np.atleast_2d(e.feature)).to(self.device)
+            held = [(float(sh), bool(fl)) for sh, fl in e.meta.get("tta", [[0.0, False]])]
+            wanted = set(self.transforms)
+            idx = [i for i, t in enumerate(held) if t in wanted] or [0]
+            if transforms is not None and [held[i] for i in idx] != transforms:
+                raise ValueError("the embeddings of one batch hold different test-time passes")
+            transforms = [held[i] for i in idx]
+            rows[id(e)] = [f[i] for i in idx]
+        if len(rows) == 1:
+            return rows[id(embeddings[0])], transforms
+        return [torch.stack([rows[id(e)][k] for e in embeddings]) for k in range(len(transforms))], transforms
+
+    def _predict_batch(self, x, feats, transforms, embeddings, bboxes, intrinsics, top_k: int) -> list[PoseEstimate]:
+        """One forward pass of crops ``x`` [B, 3, S, S] on the device, decoded, refined and placed; one
+        embedding, box and intrinsics (or None) per crop."""
+        import torch
+
+        from ..model import decode_viewpoints
+
+        with torch.inference_mode(), self._autocast():
+            out = self.model.forward_tta(x, feats, transforms)
+        meshes = {}
+        for e in embeddings:
+            if id(e) not in meshes:
+                meshes[id(e)] = self.mesh_for(e) if self.refine else None
+        refining = any(m is not None for m in meshes.values())
+        # refinement also starts from the network's alternatives (the joint top-k does not depend on k)
+        dec = decode_viewpoints(out, self.config, top_k=max(top_k, ALTERNATIVES_CONSIDERED) if refining else top_k)
+        results = []
+        for j in range(len(dec)):
+            emb, mesh = embeddings[j], meshes[id(embeddings[j])]
+            rec, vp, refinement = dec.record(j), dec.viewpoint(j), None
+            rec["alternatives"] = rec["alternatives"][:top_k]
+            if mesh is not None:
+                vp, refinement = self._refine(mesh, x[j].float().cpu(), dec, j, bboxes[j], intrinsics[j])
+            est = self._place(vp, rec, bboxes[j], intrinsics[j], emb, emb.mesh_frame[0])
+            est.refinement = refinement
+            results.append(est)
         return results
 
     def _refine(self, mesh, crop, dec, j: int, bbox, intr) -> tuple[Viewpoint, dict]:
@@ -298,8 +411,6 @@ class Predictor:
         _, center, scale = emb.mesh_frame
         mesh = self.mesh_for(emb)
         if mesh is not None:
-            from .placement import place_in_box
-
             R_n, t_n = place_in_box(mesh, R_allo, bbox, intr, self.renderer)
             note = "estimated: the mesh in the predicted rotation, moved along the box ray until its projection fills the box"
         else:
@@ -310,63 +421,3 @@ class Predictor:
         t_center = t_n / scale  # file units
         return PoseEstimate(vp, rec["confidence"], rec["alternatives"], R_n @ R_orig2canon, t_center - R_n @ center,
                             "egocentric", note, tuple(bbox), R_n, t_n)
-
-
-def pose_record(est: PoseEstimate, *, image: str, image_size, mesh_source: dict, weights_id: dict, bbox_source: str,
-                intrinsics: Intrinsics | None, intrinsics_source: str | None, up: str, timing_ms: dict) -> dict:
-    """The ``pfs-pose/1`` record of one image (docs/OUTPUT.md, docs/pose.schema.json)."""
-    return {
-        "schema": RECORD_SCHEMA,
-        "image": image,
-        "image_size": [int(image_size[0]), int(image_size[1])],
-        **mesh_source,
-        "up": up,
-        "bbox": [float(v) for v in est.bbox],
-        "bbox_source": bbox_source,
-        "viewpoint": est.viewpoint.as_dict(),
-        "confidence": {k: float(v) for k, v in est.confidence.items()},
-        "alternatives": est.alternatives,
-        "refinement": est.refinement,
-        "frame": est.frame,
-        "R_obj2cam": np.asarray(est.R_obj2cam).tolist(),
-        "t_obj2cam": None if est.t_obj2cam is None else [float(v) for v in est.t_obj2cam],
-        "t_note": est.t_note,
-        "intrinsics": None if intrinsics is None else intrinsics.as_dict(),
-        "intrinsics_source": intrinsics_source,
-        "weights": weights_id,
-        "convention": CONVENTION_ID,
-        "timing_ms": {k: round(float(v), 2) for k, v in timing_ms.items()},
-    }
-
-
-class BoxesError(PfsError):
-    """A boxes file (JSON or CSV) that cannot be read."""
-
-
-def read_boxes_file(path: Path) -> dict[str, tuple]:
-    """``{image file name: (x, y, w, h)}`` from JSON (``{"a.jpg": [x, y, w, h]}``) or CSV (``a.jpg,x,y,w,h``)."""
-    import csv
-    import json
-
-    if not path.is_file():
-        raise BoxesError(f"{path}: no such boxes file")
-    out = {}
-    try:
-        if path.suffix.lower() == ".json":
-            data = json.loads(path.read_text())
-            if not isinstance(data, dict):
-                raise ValueError("expected an object {image: [x, y, w, h]}")
-            items = data.items()
-        else:
-            rows = [r for r in csv.reader(path.read_text().splitlines()) if r and not r[0].startswith("#")]
-            if rows and rows[0][0].strip().lower() in ("image", "file", "name"):
-                rows = rows[1:]
-            items = [(r[0], r[1:5]) for r in rows]
-        for name, box in items:
-            vals = [float(v) for v in box]
-            if len(vals) != 4:
-                raise ValueError(f"{name}: expected 4 numbers")
-            out[Path(str(name).strip()).name] = tuple(vals)
-    except (ValueError, IndexError, UnicodeDecodeError) as e:
-        raise BoxesError(f"{path}: cannot read boxes ({e}); use JSON {{\"img.jpg\": [x, y, w, h]}} or CSV img.jpg,x,y,w,h") from None
-    return out

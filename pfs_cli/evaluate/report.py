@@ -1,7 +1,7 @@
 """Evaluation reports: report.json, report.md, plots (drawn with Pillow) and a contact sheet.
 
-Every file is written atomically (a temporary file in the same folder, then ``os.replace``).
-Inputs are the summary and the per-instance records made by :func:`pfs_cli.bop.run_bop_eval`
+Every file is written atomically (:mod:`pfs_cli.io`: a temporary file in the same folder, then a rename).
+Inputs are the summary and the per-instance records made by :func:`pfs_cli.evaluate.bop.run_bop_eval`
 (one list of records per method; the first method is the one evaluated, the others baselines).
 """
 
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import write_text_atomic
+from ..io import write_text_atomic
 
 REPORT_JSON = "report.json"
 REPORT_MD = "report.md"
@@ -225,7 +225,7 @@ def plot_accuracy_curve(records: dict[str, list[dict]], path) -> str:
     """Cumulative accuracy (percent of instances with rotation error below a threshold) per method."""
     from PIL import Image
 
-    from .evaluate import ACC_THRESHOLD_DEG, accuracy_curve_pct
+    from .metrics import ACC_THRESHOLD_DEG, accuracy_curve_pct
 
     img = Image.new("RGB", (720, 460), "white")
     p = _Plot(img, (80, 40, 700, 390), (0, 180), (0, 100), "Cumulative rotation accuracy",
@@ -242,7 +242,7 @@ def plot_accuracy_curve(records: dict[str, list[dict]], path) -> str:
         acc = float(accuracy_curve_pct(_rot_errors(recs), [ACC_THRESHOLD_DEG])[0])
         items.append((f"{name} (Acc_pi/6 {acc:.1f}%)", color))
     p.legend(items, "br")
-    from .images import save_image_atomic
+    from ..images import save_image_atomic
 
     save_image_atomic(img, path)
     return str(path)
@@ -278,7 +278,7 @@ def plot_error_histogram(records: dict[str, list[dict]], path, bin_deg: float = 
             p.d.line(pts, fill=color, width=2)
         items.append((name, color))
     p.legend(items, "tr")
-    from .images import save_image_atomic
+    from ..images import save_image_atomic
 
     save_image_atomic(img, path)
     return str(path)
@@ -316,7 +316,7 @@ def plot_per_object(summary: dict, path) -> str:
         d.rectangle([x, 462, x + 22, 474], fill=color)
         d.text((x + 28, 468), name, fill="black", font=_font(12), anchor="lm")
         x += 40 + int(d.textlength(name, font=_font(12)))
-    from .images import save_image_atomic
+    from ..images import save_image_atomic
 
     save_image_atomic(img, path)
     return str(path)
@@ -329,7 +329,7 @@ def _overlay(image, mesh, R_obj2cam, t_obj2cam, intrinsics, renderer, color):
     """The mesh (file-frame pose, file units) rendered with ``intrinsics``, blended on ``image`` in ``color``."""
     from PIL import Image
 
-    from .overlay import blend_render
+    from ..overlay import blend_render
 
     R_norm, t_center = mesh.pose_from_orig(R_obj2cam, t_obj2cam)
     res = renderer.render(mesh, R_norm, t_center * mesh.scale, intrinsics, style="grey")
@@ -341,9 +341,9 @@ def contact_sheet(records: list[dict], meshes: dict, dataset_root, path, n: int 
     predicted pose (green) and in the true pose (magenta), with a caption."""
     from PIL import Image, ImageDraw
 
-    from .camera import Intrinsics, bbox_center, crop_transform, ray_direction, square_box, translation_on_ray
-    from .images import load_image, resize_and_pad, save_image_atomic
-    from .render import Renderer
+    from ..camera import Intrinsics, bbox_center, crop_transform, ray_direction, square_box, translation_on_ray
+    from ..images import load_image, resize_and_pad, save_image_atomic
+    from ..render import Renderer
 
     order = sorted(range(len(records)), key=lambda i: records[i]["errors"]["rot_deg"])
     n = max(1, min(n, (len(order) + 1) // 2))
@@ -396,7 +396,7 @@ def contact_sheet(records: list[dict], meshes: dict, dataset_root, path, n: int 
 def write_figures(out_dir, summary: dict, records: dict[str, list[dict]], *, meshes: dict, dataset_root,
                   contact_sheet_n: int = 6, progress=None) -> dict:
     """The plots and the contact sheet; returns {kind: path (or None when it could not be drawn)}."""
-    from .render import RenderError
+    from ..render import RenderError
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

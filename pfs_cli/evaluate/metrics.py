@@ -27,8 +27,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .camera import transform_points
-from .pose import geodesic_error_deg
+from ..camera import transform_points
+from ..pose import geodesic_error_deg
 
 ACC_THRESHOLD_DEG = 30.0  # Acc_pi/6
 ADD_DIAMETER_FRACTION = 0.1  # ADD-0.1d
