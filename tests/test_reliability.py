@@ -91,7 +91,16 @@ def test_folder_run_where_every_image_fails_writes_nothing(tmp_path, horse_npz):
 
 # --- unwritable outputs: found before the work, one line ---------------------------------------------
 @pytest.mark.parametrize("cmd", ["predict", "embed-shape", "overlay", "render-views"])
-def test_unwritable_outputs_are_one_line_before_any_work(tmp_path, cmd):
+def test_unwritable_outputs_are_one_line_before_any_work(tmp_path, monkeypatch, cmd):
+    import pfs_cli.mesh
+    import pfs_cli.predict.predictor
+
+    def no_work(*a, **k):
+        raise AssertionError("the work started before the output path was checked")
+
+    # refused before loading weights or the mesh: either would be an internal error (exit 2) here
+    monkeypatch.setattr(pfs_cli.predict.predictor.Predictor, "__init__", no_work)
+    monkeypatch.setattr(pfs_cli.mesh, "load_mesh", no_work)
     a_file = tmp_path / "a_file"
     a_file.write_text("x")
     a_dir = tmp_path / "a_dir.json"
@@ -103,11 +112,9 @@ def test_unwritable_outputs_are_one_line_before_any_work(tmp_path, cmd):
                 "embed-shape": ["embed-shape", SAMPLES / "horse.obj", "--out", out],
                 "overlay": ["overlay", PHOTO, SAMPLES / "horse.obj", "--pose", PHOTO.with_suffix(".json"), "--out", out],
                 "render-views": ["render-views", SAMPLES / "horse.obj", "--out", out]}[cmd]
-        t0 = time.perf_counter()
         res = runner.invoke(app, [str(a) for a in args])
         assert res.exit_code == 1, res.output
         assert str(out.name) in one_error_line(res.stderr)
-        assert time.perf_counter() - t0 < 5.0  # refused before loading weights or rendering
     assert a_file.read_text() == "x" and not any(a_dir.iterdir())
 
 
