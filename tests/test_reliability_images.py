@@ -86,9 +86,11 @@ def test_just_over_the_limit_is_refused_from_the_header_without_decoding(tmp_pat
     assert side * side > MAX_IMAGE_PIXELS and (side - 1) ** 2 <= MAX_IMAGE_PIXELS
     p = grey_png(tmp_path / "over.png", side, side)
     # in a fresh process: its peak memory shows nothing was decoded (a decode to RGB would be 600 MB)
-    code = ("import resource, sys\nfrom pfs_cli.images import ImageError, load_image\n"
+    # VmHWM: the peak of this process's own memory map (ru_maxrss can carry the forking parent's peak)
+    code = ("import sys\nfrom pfs_cli.images import ImageError, load_image\n"
             "try:\n    load_image(sys.argv[1])\nexcept ImageError as e:\n    print(e)\n"
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss // 1024)")
+            "with open('/proc/self/status') as f:\n    hwm = [ln for ln in f if ln.startswith('VmHWM:')][0]\n"
+            "print(int(hwm.split()[1]) // 1024)")
     res = subprocess.run([sys.executable, "-W", "default", "-c", code, str(p)], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and res.stderr == "", res.stderr  # no warning reaches stderr
     msg, peak_mb = res.stdout.strip().splitlines()
