@@ -6,6 +6,9 @@ Frames
 ------
 * **Canonical object frame** ``obj``: the user's mesh after the up-axis
   alignment done by :mod:`pfs_cli.mesh` (``--up``): right-handed, **+Z up**.
+  It has the axes of mesh.py's ``canon`` and ``norm`` frames, so a rotation built
+  here is ``R_norm2cam``; records report ``R_obj2cam`` in the mesh FILE's frame
+  (``orig``): ``R_orig2cam = R_norm2cam @ R_orig2canon`` (docs/ARCHITECTURE.md, "Frames").
   Its origin is the centre of the mesh's bounding box. The "front" of an
   object is the side facing **-Y** (a Y-up OBJ/glTF file whose front faces +Z
   lands there after ``--up y``).
