@@ -270,3 +270,28 @@ def test_embedding_whose_mesh_is_gone_predicts_unrefined_with_a_warning(tmp_path
     assert res.exit_code == 0, res.output
     assert json.loads(res.stdout)["refinement"] is None
     assert "not refined" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_a_weights_manifest_sets_the_refinement(tmp_path, shipped):
+    """RefineConfig is reachable: a manifest's optional "refine" object replaces defaults, checked at load."""
+    import shutil
+
+    from pfs_cli.errors import PfsError
+    from pfs_cli.predict import Predictor
+
+    assert shipped.refine_config == RefineConfig() and shipped.refiner.cfg == RefineConfig()
+    src = ROOT / "pfs_cli" / "assets" / "weights"
+    for f in src.glob("pfs-mv-default*"):
+        shutil.copy(f, tmp_path / f.name)
+    man_path = tmp_path / "pfs-mv-default.json"
+    man = json.loads(man_path.read_text())
+    man_path.write_text(json.dumps({**man, "refine": {"moves_per_step": 3, "polish_steps_deg": [5, 2.5]}}))
+    p = Predictor(str(tmp_path / "pfs-mv-default.pt"), tta=False)
+    assert p.refiner.cfg.moves_per_step == 3 and p.refiner.cfg.polish_steps_deg == (5, 2.5)
+    assert p.refiner.cfg.prior_weight == RefineConfig().prior_weight  # the rest stays default
+    for bad, why in (({"moves": 3}, "unknown refine setting"), ({"moves_per_step": 0}, "bad refine settings"),
+                     ([1], "must be an object")):
+        man_path.write_text(json.dumps({**man, "refine": bad}))
+        with pytest.raises(PfsError, match=why) as e:
+            Predictor(str(tmp_path / "pfs-mv-default.pt"), tta=False)
+        assert str(man_path) in str(e.value)

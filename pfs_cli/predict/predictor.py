@@ -25,7 +25,7 @@ from ..camera import (allocentric_to_egocentric, bbox_center, depth_from_box, ne
 from ..embedding import EmbeddingError, ShapeEmbedding, embedding_meta
 from ..images import resize_and_pad
 from ..pose import Viewpoint, viewpoint_to_rotation
-from .refine import ALTERNATIVES_CONSIDERED, Refiner, can_refine, distance_from_box
+from .refine import ALTERNATIVES_CONSIDERED, RefineConfig, Refiner, can_refine, distance_from_box
 
 
 @dataclass
@@ -110,6 +110,10 @@ class Predictor:
         # that have the spatial match encoder it scores with; it needs the mesh (kept in memory, or
         # reloaded from an embedding's recorded path).
         self.refine = bool(refine) and can_refine(self.config)
+        # the refinement's settings: RefineConfig's defaults, with the fields a weights manifest's optional
+        # "refine" object sets (docs/WEIGHTS.md); checked here, at load time, with one line naming the manifest
+        self.refine_config = RefineConfig.from_dict(lw.manifest.get("refine"),
+                                                    f"{lw.path.with_suffix('.json')}" if lw.path else "manifest")
         self._refiner = None
         self.load_seconds = time.perf_counter() - t0
 
@@ -124,8 +128,8 @@ class Predictor:
     @property
     def refiner(self):
         if self._refiner is None:
-            self._refiner = Refiner(self.model, self.renderer, device=self.device, autocast=self._autocast,
-                                    comparator=self.comparator)
+            self._refiner = Refiner(self.model, self.renderer, self.refine_config, device=self.device,
+                                    autocast=self._autocast, comparator=self.comparator)
         return self._refiner
 
     # -- shape ------------------------------------------------------------------------------

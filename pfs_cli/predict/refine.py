@@ -76,6 +76,28 @@ class RefineConfig:
         if self.alternative_starts < 0 or self.prior_weight < 0 or self.polish_prior_weight < 0:
             raise ValueError("alternative_starts, prior_weight and polish_prior_weight must be >= 0")
 
+    @classmethod
+    def from_dict(cls, d: dict | None, source: str = "refine settings") -> "RefineConfig":
+        """The defaults with ``d``'s fields replaced (a weights manifest's ``"refine"`` object); lists become
+        tuples. An unknown field or a bad value is one :class:`~pfs_cli.errors.PfsError` line naming ``source``."""
+        import dataclasses
+
+        from ..errors import PfsError
+
+        if not d:
+            return cls()
+        if not isinstance(d, dict):
+            raise PfsError(f"{source}: 'refine' must be an object of RefineConfig fields, got {type(d).__name__}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise PfsError(f"{source}: unknown refine setting(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}")
+        vals = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        try:
+            return cls(**vals)
+        except (TypeError, ValueError) as e:
+            raise PfsError(f"{source}: bad refine settings ({e})") from None
+
 
 @dataclass
 class RefineResult:
