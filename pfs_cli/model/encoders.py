@@ -14,6 +14,15 @@ PoseFromShape checkpoints (docs/WEIGHTS.md, "Converting the authors' checkpoints
   ``shape_encoder.conv1..3``, ``bn1..3``).
 
 The shape-less Baseline ("none") has no shape encoder at all.
+
+Glossary of matching (the words the code and docs use for one thing each):
+
+* **match encoder** (:class:`SpatialMatchEncoder`, ``PoseNet.match_encoder``): the spatial
+  encoder shared by the query crop and the views; older text calls it the *matcher* or the
+  *match trunk*. ``fusion='match'`` feeds its query-view cosine similarities (the model output
+  ``match_logits``) to the head.
+* **comparator** (:class:`MatchComparator`): a copy of the match encoder's top blocks fine-tuned
+  to rank renders a few degrees apart; only the refinement's polish uses it.
 """
 
 from __future__ import annotations

@@ -16,6 +16,12 @@ Weights that ship a comparator (:class:`pfs_cli.model.encoders.MatchComparator`,
 polish the winner: a finer climb of the comparator's score, whose features were fine-tuned to rank renders
 a few degrees apart, where the match features are noisy (session 11).
 
+Glossary of refinement: **refinement** is the whole render-and-compare step after the network; a
+**start** is a viewpoint it begins from; the **search** is the greedy **climb** (accepted moves of
+shrinking step sizes) of the match score from each start; the **choice** takes the best start's result
+by score + ``prior_weight`` x log belief; the **polish** is the final, finer climb of the comparator's
+score (plus ``polish_prior_weight`` x the smooth belief).
+
 Renders are grey, shaded from a depth-only pass like the views (several times faster than lit renders
 on llvmpipe). Measured in benchmarks/trials.md (sessions 8, 9 and 11) and benchmarks/accuracy.md.
 """
