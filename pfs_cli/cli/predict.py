@@ -93,11 +93,10 @@ def predict_cmd(
             fixed = four_numbers(bbox, "--bbox")
             box_for = lambda f: (fixed, "given")  # noqa: E731
     intr_for = intrinsics_option(intrinsics)
-    if is_embedding_path(shape):
-        load_embedding(shape)  # a bad file is refused before the weights load
+    emb = load_embedding(shape) if is_embedding_path(shape) else None  # a bad file is refused before the weights load
     estimator = PoseEstimator(weights, tta=tta, tta_passes=tta_passes, refine=refine, bf16=bf16, batch_size=batch_size)
     warn_if_untrained(estimator.predictor)
-    opened = estimator.open_shape(shape, up=up)
+    opened = estimator.open_shape(shape, up=up, embedding=emb)
     check_resumable(out, previous, opened.mesh_sha256, estimator.weights_id)
     estimator.embed(opened)
     if overlay_dir is not None and estimator.mesh_of(opened) is None:

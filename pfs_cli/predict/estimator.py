@@ -116,14 +116,15 @@ class PoseEstimator:
         return self.predictor.weights_id
 
     # -- shapes ---------------------------------------------------------------------------------
-    def open_shape(self, path: str | os.PathLike, up: str = "y") -> Shape:
+    def open_shape(self, path: str | os.PathLike, up: str = "y", embedding=None) -> Shape:
         """Open a mesh file or an ``.npz`` embedding without embedding yet (a mesh is loaded and hashed;
-        an embedding is validated against these weights). ``up`` is the mesh file's up axis."""
+        an embedding is validated against these weights). ``up`` is the mesh file's up axis.
+        ``embedding``: the ShapeEmbedding already loaded from ``path`` (it is not read again)."""
         from ..embedding import is_embedding_path, load_embedding
         from ..mesh import load_mesh
 
         if is_embedding_path(path):
-            emb = load_embedding(path)
+            emb = embedding if embedding is not None else load_embedding(path)
             self.predictor.check_embedding(emb, str(path))
             return Shape(str(path), emb.meta["mesh"]["sha256"], emb.meta["mesh"]["up"], embedding=emb)
         mesh = load_mesh(path, up=up)
