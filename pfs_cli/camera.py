@@ -13,7 +13,9 @@ Conventions (see :mod:`pfs_cli.pose` for the object frame and viewpoints):
   crop centre. The *virtual camera* of a crop has its optical axis on that
   ray and is turned from the real camera by the smallest rotation
   ``R_virt2cam`` (axis ``z x ray``). Then
-  ``R_obj2cam (egocentric) = R_virt2cam @ R_obj2virt (allocentric)``.
+  ``R_src2cam (egocentric) = R_virt2cam @ R_src2virt (allocentric)``.
+* ``src`` in a name: the object frame the caller works in (``orig`` or ``norm`` of
+  :mod:`pfs_cli.mesh`, docs/ARCHITECTURE.md "Frames"); the function does not care which.
 * Placement: :func:`place_in_box` turns the network's allocentric rotation and a box
   into the egocentric ``R_norm2cam`` and the translation whose projection fills the
   box; :func:`assumed_intrinsics` stands in for a photo without calibration. It lives
@@ -72,7 +74,7 @@ class Intrinsics:
 def opencv_to_opengl(R_cv: np.ndarray, t_cv: np.ndarray | None = None):
     """Pose in an OpenCV camera -> the same pose in an OpenGL camera (and back: it is an involution).
 
-    ``R_cv`` maps object -> OpenCV camera; returns ``R_gl`` (and ``t_gl`` when ``t_cv`` is given).
+    ``R_cv`` maps an object frame -> OpenCV camera; returns ``R_gl`` (and ``t_gl`` when ``t_cv`` is given).
     """
     R_gl = _CV_GL @ np.asarray(R_cv, dtype=np.float64)
     if t_cv is None:
@@ -82,14 +84,14 @@ def opencv_to_opengl(R_cv: np.ndarray, t_cv: np.ndarray | None = None):
 
 def transform_points(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """``(N, 3)`` points -> ``R @ p + t`` for each row, float64 (e.g. object -> camera with
-    ``R_obj2cam`` (3, 3) and ``t_obj2cam`` (3,))."""
+    ``R_src2cam`` (3, 3) and ``t_src2cam`` (3,))."""
     p = np.asarray(points, dtype=np.float64)
     return p @ np.asarray(R, dtype=np.float64).T + np.asarray(t, dtype=np.float64).reshape(1, 3)
 
 
-def project_points(points_obj: np.ndarray, R_obj2cam: np.ndarray, t_obj2cam: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Project Nx3 object points to Nx2 pixels (u, v) with an OpenCV camera."""
-    p_cam = transform_points(points_obj, R_obj2cam, t_obj2cam)
+def project_points(points_src: np.ndarray, R_src2cam: np.ndarray, t_src2cam: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Project Nx3 object points (of the frame ``src``) to Nx2 pixels (u, v) with an OpenCV camera."""
+    p_cam = transform_points(points_src, R_src2cam, t_src2cam)
     uvw = p_cam @ np.asarray(K, dtype=np.float64).T
     return uvw[:, :2] / uvw[:, 2:3]
 
@@ -197,18 +199,18 @@ def virtual_to_camera_rotation(ray_cam: np.ndarray) -> np.ndarray:
     return vectors_to_rotation((0.0, 0.0, 1.0), ray_cam)
 
 
-def allocentric_to_egocentric(R_obj2virt: np.ndarray, ray_cam: np.ndarray) -> np.ndarray:
-    """Rotation seen by the crop's virtual camera -> rotation in the real camera."""
-    return virtual_to_camera_rotation(ray_cam) @ np.asarray(R_obj2virt, dtype=np.float64)
+def allocentric_to_egocentric(R_src2virt: np.ndarray, ray_cam: np.ndarray) -> np.ndarray:
+    """Rotation seen by the crop's virtual camera -> rotation in the real camera (``R_src2cam``)."""
+    return virtual_to_camera_rotation(ray_cam) @ np.asarray(R_src2virt, dtype=np.float64)
 
 
-def egocentric_to_allocentric(R_obj2cam: np.ndarray, ray_cam: np.ndarray) -> np.ndarray:
-    """Rotation in the real camera -> rotation seen along ``ray_cam``."""
-    return virtual_to_camera_rotation(ray_cam).T @ np.asarray(R_obj2cam, dtype=np.float64)
+def egocentric_to_allocentric(R_src2cam: np.ndarray, ray_cam: np.ndarray) -> np.ndarray:
+    """Rotation in the real camera -> rotation seen along ``ray_cam`` (``R_src2virt``)."""
+    return virtual_to_camera_rotation(ray_cam).T @ np.asarray(R_src2cam, dtype=np.float64)
 
 
 def translation_on_ray(ray_cam: np.ndarray, depth: float) -> np.ndarray:
-    """The point on ``ray_cam`` at depth ``depth`` (its z), as a ``t_obj2cam``."""
+    """The point on ``ray_cam`` at depth ``depth`` (its z, in the caller's units), as a ``t_src2cam``."""
     r = np.asarray(ray_cam, dtype=np.float64)
     return r * (depth / r[2])
 
@@ -216,7 +218,7 @@ def translation_on_ray(ray_cam: np.ndarray, depth: float) -> np.ndarray:
 # --- placement: an allocentric rotation + a box -> a full pose ----------------------------------
 #
 # With intrinsics (given or assumed) and the box, :func:`place_in_box` finds the egocentric
-# ``R_obj2cam`` and the translation whose projection fills the box: the object is moved along the
+# ``R_norm2cam`` and the translation whose projection fills the box: the object is moved along the
 # box's ray until its projected box has the size of the given box, and the ray is moved until the two
 # boxes share a centre. The rotation stays the one seen along the ray through the box centre (the
 # definition of the allocentric viewpoint); only the translation moves. The box of a rendered
@@ -255,29 +257,29 @@ def hull_points(mesh) -> np.ndarray:
     return pts
 
 
-def place_in_box(mesh, R_obj2virt: np.ndarray, bbox_xywh, intrinsics: Intrinsics, renderer=None, iterations: int = 8):
+def place_in_box(mesh, R_norm2virt: np.ndarray, bbox_xywh, intrinsics: Intrinsics, renderer=None, iterations: int = 8):
     """Allocentric rotation + box -> ``(R_norm2cam, t_norm2cam)`` (norm units), egocentric.
 
     ``renderer`` is not needed (kept for callers that pass one).
     """
     x, y, w, h = (float(v) for v in bbox_xywh)
     K = intrinsics.K
-    depth = max(depth_from_box(bbox_xywh, intrinsics), 1.05)  # the unit sphere spans about the box; stay in front
-    target_c = bbox_center(bbox_xywh)
+    depth_radii = max(depth_from_box(bbox_xywh, intrinsics), 1.05)  # the unit sphere spans about the box; stay in front
+    target_c = bbox_center(bbox_xywh)  # pixels, as aim and got_c
     aim = target_c.copy()
-    R = allocentric_to_egocentric(R_obj2virt, ray_direction(target_c, K))
-    pts = hull_points(mesh)
+    R_norm2cam = allocentric_to_egocentric(R_norm2virt, ray_direction(target_c, K))
+    points_norm = hull_points(mesh)
     for _ in range(iterations):
-        t = translation_on_ray(ray_direction(aim, K), depth)
-        if transform_points(pts, R, t)[:, 2].min() <= 1e-6:  # part of the object behind the camera: back off
-            depth *= 1.5
+        t_norm2cam = translation_on_ray(ray_direction(aim, K), depth_radii)
+        if transform_points(points_norm, R_norm2cam, t_norm2cam)[:, 2].min() <= 1e-6:  # part of the object behind the camera: back off
+            depth_radii *= 1.5
             continue
-        uv = project_points(pts, R, t, K)
+        uv = project_points(points_norm, R_norm2cam, t_norm2cam, K)
         (u0, v0), (u1, v1) = uv.min(axis=0), uv.max(axis=0)
         ratio = math.hypot(u1 - u0, v1 - v0) / math.hypot(w, h)
-        depth *= ratio
+        depth_radii *= ratio
         got_c = np.array([(u0 + u1) / 2.0, (v0 + v1) / 2.0])
         aim = aim + (target_c - got_c)
         if abs(ratio - 1.0) < 1e-4 and np.abs(target_c - got_c).max() < 0.05:
             break
-    return R, translation_on_ray(ray_direction(aim, K), depth)
+    return R_norm2cam, translation_on_ray(ray_direction(aim, K), depth_radii)

@@ -4,7 +4,7 @@ computed from a depth map.
 
 * Each render style has its own lighting (:meth:`Lighting.default`: ambient light, a headlight and a
   light from the camera's upper left); ``Renderer.render(..., lighting=Lighting(...))`` sets other
-  light strengths and colours, adds lights fixed in the object frame and overrides the material's
+  light strengths and colours, adds lights fixed in the ``norm`` frame and overrides the material's
   roughness / metalness, for that render only.
 * Directions are in the ``norm`` (object) frame; light poses are OpenGL poses (a directional light
   shines along its -z), used only by :mod:`pfs_cli.render`.
@@ -30,23 +30,23 @@ def _rgb(value) -> tuple[float, float, float]:
 class Light:
     """A directional light: ``intensity`` (pyrender's units) and RGB ``color`` in [0, 1].
 
-    ``from_obj``: ``None`` for the two camera lights of :class:`Lighting` (posed with the camera by
-    :meth:`Renderer.render`); for an object light, the direction of the norm (object) frame the light
-    comes FROM (it shines along ``-from_obj``), fixed to the object whatever the camera pose.
+    ``from_norm``: ``None`` for the two camera lights of :class:`Lighting` (posed with the camera by
+    :meth:`Renderer.render`); for an object light, the direction (``norm`` frame) the light
+    comes FROM (it shines along ``-from_norm``), fixed to the object whatever the camera pose.
     """
 
     intensity: float
     color: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    from_obj: tuple[float, float, float] | None = None
+    from_norm: tuple[float, float, float] | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "intensity", float(self.intensity))
         object.__setattr__(self, "color", _rgb(self.color))
-        if self.from_obj is not None:
-            d = tuple(float(c) for c in np.asarray(self.from_obj, dtype=np.float64).reshape(3))
+        if self.from_norm is not None:
+            d = tuple(float(c) for c in np.asarray(self.from_norm, dtype=np.float64).reshape(3))
             if not np.linalg.norm(d) > 0:
-                raise ValueError("a light's from_obj direction must be non-zero")
-            object.__setattr__(self, "from_obj", d)
+                raise ValueError("a light's from_norm direction must be non-zero")
+            object.__setattr__(self, "from_norm", d)
 
 
 @dataclass(frozen=True)
@@ -55,7 +55,7 @@ class Lighting:
 
     The camera lights move with the camera: ``headlight`` along the optical axis, ``side_light``
     from the camera's upper left (turned 40 deg about its x axis, then -35 deg about its y axis).
-    ``object_lights`` (each with ``from_obj``) are fixed in the object frame. ``roughness`` /
+    ``object_lights`` (each with ``from_norm``) are fixed in the ``norm`` frame. ``roughness`` /
     ``metallic``: the metallic-roughness factors of every material of the mesh; ``None`` keeps the
     mesh's own. :meth:`default` gives a style's lighting, the one of a render without ``lighting``.
     """
@@ -70,10 +70,10 @@ class Lighting:
     def __post_init__(self):
         object.__setattr__(self, "ambient", _rgb(self.ambient))
         object.__setattr__(self, "object_lights", tuple(self.object_lights))
-        if self.headlight.from_obj is not None or self.side_light.from_obj is not None:
-            raise ValueError("the headlight and side light move with the camera: give them no from_obj")
-        if any(light.from_obj is None for light in self.object_lights):
-            raise ValueError("an object light needs its from_obj direction")
+        if self.headlight.from_norm is not None or self.side_light.from_norm is not None:
+            raise ValueError("the headlight and side light move with the camera: give them no from_norm")
+        if any(light.from_norm is None for light in self.object_lights):
+            raise ValueError("an object light needs its from_norm direction")
         for name in ("roughness", "metallic"):
             v = getattr(self, name)
             if v is not None:
@@ -90,9 +90,9 @@ class Lighting:
         return cls(ambient=(ambient,) * 3, headlight=Light(1.6), side_light=Light(1.0))
 
 
-def light_pose(from_obj) -> np.ndarray:
-    """Pose of a pyrender directional light shining along ``-from_obj`` (OpenGL lights shine along -z)."""
-    direction = np.asarray(from_obj, dtype=np.float64)
+def light_pose(from_norm) -> np.ndarray:
+    """Pose of a pyrender directional light shining along ``-from_norm`` (OpenGL lights shine along -z)."""
+    direction = np.asarray(from_norm, dtype=np.float64)
     z = direction / np.linalg.norm(direction)
     x = np.cross([0.0, 0.0, 1.0], z)
     x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([1.0, 0.0, 0.0])

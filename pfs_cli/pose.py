@@ -4,26 +4,26 @@ Convention id: ``pfs-v1``.
 
 Frames
 ------
-* **Canonical object frame** ``obj``: the user's mesh after the up-axis
-  alignment done by :mod:`pfs_cli.mesh` (``--up``): right-handed, **+Z up**.
-  It has the axes of mesh.py's ``canon`` and ``norm`` frames, so a rotation built
-  here is ``R_norm2cam``; records report ``R_obj2cam`` in the mesh FILE's frame
-  (``orig``): ``R_orig2cam = R_norm2cam @ R_orig2canon`` (docs/ARCHITECTURE.md, "Frames").
-  Its origin is the centre of the mesh's bounding box. The "front" of an
+* **Object frame** ``norm`` (mesh.py's names, docs/ARCHITECTURE.md, "Frames"): the user's
+  mesh after the up-axis alignment done by :mod:`pfs_cli.mesh` (``--up``; the ``canon``
+  frame): right-handed, **+Z up**, then centred on the bounding-box centre (``norm``).
+  ``canon`` and ``norm`` share their axes, so a rotation built here is ``R_norm2cam``
+  (= ``R_canon2cam``); records report ``R_obj2cam`` in the mesh FILE's frame (``orig``):
+  ``R_orig2cam = R_norm2cam @ R_orig2canon``. The "front" of an
   object is the side facing **-Y** (a Y-up OBJ/glTF file whose front faces +Z
   lands there after ``--up y``).
 * **Camera frame** ``cam``: OpenCV, x right, y down, z forward (along the
   optical axis, into the scene). OpenGL frames exist only inside
   :mod:`pfs_cli.render`, through :func:`pfs_cli.camera.opencv_to_opengl`.
-* ``R_obj2cam`` (3x3) maps object coordinates to camera coordinates:
-  ``p_cam = R_obj2cam @ p_obj + t_obj2cam``. Column vectors, degrees in all
+* ``R_norm2cam`` (3x3) maps object coordinates to camera coordinates:
+  ``p_cam = R_norm2cam @ p_norm + t_norm2cam``. Column vectors, degrees in all
   public names (``*_deg``), radians only inside functions.
 
 Viewpoint (azimuth, elevation, in-plane), degrees
 -------------------------------------------------
 A camera looks at the object's origin from the direction
 
-    C(a, e) = (sin a * cos e,  -cos a * cos e,  sin e)        (in ``obj``)
+    C(a, e) = (sin a * cos e,  -cos a * cos e,  sin e)        (in ``norm``)
 
 * **azimuth** ``a`` in [0, 360): the camera's angle about +Z (up). ``a = 0``:
   the camera is in front of the object (on -Y) and sees its front; ``a = 90``:
@@ -36,13 +36,13 @@ A camera looks at the object's origin from the direction
   |e| < 90). Positive ``i`` turns the object's image **counter-clockwise**
   as a person sees the picture.
 
-The camera axes at ``i = 0`` are (in ``obj``): forward ``f = -C``, right
+The camera axes at ``i = 0`` are (in ``norm``): forward ``f = -C``, right
 ``r = (cos a, sin a, 0)``, down ``d = f x r``. Then
 
-    R_obj2cam = Rz(-i) @ [r; d; f]      (rows r, d, f)
+    R_norm2cam = Rz(-i) @ [r; d; f]      (rows r, d, f)
 
 where ``Rz(t)`` is the rotation by ``t`` about the camera z axis. Worked
-example: ``Viewpoint(0, 0, 0)`` gives ``R_obj2cam = [[1,0,0],[0,0,-1],[0,1,0]]``:
+example: ``Viewpoint(0, 0, 0)`` gives ``R_norm2cam = [[1,0,0],[0,0,-1],[0,1,0]]``:
 object +X goes to image right, object +Z (up) to image up (-y_cam), object +Y
 (the back) away from the camera. See docs/CONVENTIONS.md for a picture.
 
@@ -127,7 +127,7 @@ class Viewpoint:
 
 
 def camera_direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
-    """Unit vector from the object origin to the camera, in ``obj`` (C(a, e) above)."""
+    """Unit vector from the object origin to the camera, in ``norm`` (C(a, e) above)."""
     a, e = math.radians(azimuth_deg), math.radians(elevation_deg)
     return np.array([math.sin(a) * math.cos(e), -math.cos(a) * math.cos(e), math.sin(e)])
 
@@ -153,7 +153,7 @@ def angle_to_rotation_y(angle_deg: float) -> np.ndarray:
 
 def angle_to_rotation_z(angle_deg: float) -> np.ndarray:
     """3x3 rotation by ``angle_deg`` (degrees) about +Z, turning +X towards +Y:
-    ``[[c, -s, 0], [s, c, 0], [0, 0, 1]]``. In ``obj`` (+Z up): counter-clockwise seen from above."""
+    ``[[c, -s, 0], [s, c, 0], [0, 0, 1]]``. In ``norm`` (+Z up): counter-clockwise seen from above."""
     t = math.radians(angle_deg)
     c, s = math.cos(t), math.sin(t)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -216,7 +216,7 @@ def random_rotation(rng: np.random.Generator) -> np.ndarray:
 
 
 def viewpoint_to_rotation(vp: Viewpoint) -> np.ndarray:
-    """Viewpoint -> ``R_obj2cam`` (3x3, OpenCV camera). The one angles->matrix function."""
+    """Viewpoint -> ``R_norm2cam`` (3x3, OpenCV camera). The one angles->matrix function."""
     a = math.radians(vp.azimuth_deg)
     f = -camera_direction(vp.azimuth_deg, vp.elevation_deg)
     r = np.array([math.cos(a), math.sin(a), 0.0])
@@ -225,10 +225,10 @@ def viewpoint_to_rotation(vp: Viewpoint) -> np.ndarray:
     return angle_to_rotation_z(-vp.inplane_deg) @ R_view
 
 
-def rotation_to_viewpoint(R_obj2cam: np.ndarray) -> Viewpoint:
-    """``R_obj2cam`` -> Viewpoint (inverse of :func:`viewpoint_to_rotation`)."""
-    R = project_to_so3(np.asarray(R_obj2cam, dtype=np.float64))
-    f = R[2]  # optical axis in obj
+def rotation_to_viewpoint(R_norm2cam: np.ndarray) -> Viewpoint:
+    """``R_norm2cam`` -> Viewpoint (inverse of :func:`viewpoint_to_rotation`)."""
+    R = project_to_so3(np.asarray(R_norm2cam, dtype=np.float64))
+    f = R[2]  # optical axis in norm
     e = math.degrees(math.asin(float(np.clip(-f[2], -1.0, 1.0))))
     if math.hypot(f[0], f[1]) < 1e-9:
         a = 0.0

@@ -1,8 +1,8 @@
 """Offscreen rendering of a :class:`pfs_cli.mesh.Mesh` (pyrender, headless).
 
-* Poses are given in the OpenCV camera frame (``R_obj2cam``, ``t_obj2cam`` of
-  the ``norm`` mesh, norm units); the OpenGL flip happens here, through
-  :func:`pfs_cli.camera.opencv_to_opengl`, and nowhere else.
+* Poses are given in the OpenCV camera frame (``R_norm2cam``, ``t_norm2cam`` of
+  the ``norm`` mesh, norm units: camera distances in bounding-sphere radii, ``*_radii``);
+  the OpenGL flip happens here, through :func:`pfs_cli.camera.opencv_to_opengl`, and nowhere else.
 * GL platform: ``PFS_GL_PLATFORM=egl|osmesa`` overrides; otherwise EGL when
   libEGL is installed, else OSMesa. It must be chosen before OpenGL is
   imported, so this module sets ``PYOPENGL_PLATFORM`` on import of pyrender.
@@ -14,7 +14,7 @@
 * Lighting (:mod:`pfs_cli.lighting`): each style has its own
   (:meth:`Lighting.default`: ambient light, a headlight and a light from the
   camera's upper left); ``render(..., lighting=Lighting(...))`` sets other light
-  strengths and colours, adds lights fixed in the object frame and overrides the
+  strengths and colours, adds lights fixed in the ``norm`` frame and overrides the
   material's roughness / metalness, for that render only (the next render without
   ``lighting`` has the default). The grey view style's depth shading
   (:func:`pfs_cli.lighting.shade_depth`) lives there too.
@@ -40,7 +40,7 @@ from .pose import Viewpoint, angle_to_rotation_x, angle_to_rotation_y, viewpoint
 
 DEFAULT_VIEW_ELEVATIONS_DEG = (0.0, 30.0)
 DEFAULT_VIEW_AZIMUTHS_DEG = (0.0, 60.0, 120.0, 180.0, 240.0, 300.0)
-VIEW_DISTANCE = 2.0  # camera distance for views, in units of the bounding-sphere radius (as the paper)
+VIEW_DISTANCE = 2.0  # camera distance for views, in radii (of the bounding sphere: norm units; as the paper)
 
 
 class RenderError(PfsError):
@@ -98,14 +98,14 @@ class _Scene:
     object_light_nodes: list = field(default_factory=list)
 
 
-def fit_fov_deg(distance: float, margin: float = 1.0) -> float:
-    """Vertical field of view in which the unit bounding sphere fits at ``distance``."""
-    return math.degrees(2.0 * math.asin(min(1.0, margin / distance)))
+def fit_fov_deg(distance_radii: float, margin: float = 1.0) -> float:
+    """Vertical field of view in which the unit bounding sphere (grown by ``margin``) fits at ``distance_radii``."""
+    return math.degrees(2.0 * math.asin(min(1.0, margin / distance_radii)))
 
 
-def viewpoint_pose(vp: Viewpoint, distance: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(R_obj2cam, t_obj2cam)`` of a camera at ``vp`` looking at the origin from ``distance``."""
-    return viewpoint_to_rotation(vp), np.array([0.0, 0.0, float(distance)])
+def viewpoint_pose(vp: Viewpoint, distance_radii: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(R_norm2cam, t_norm2cam)`` of a camera at ``vp`` looking at the origin from ``distance_radii``."""
+    return viewpoint_to_rotation(vp), np.array([0.0, 0.0, float(distance_radii)])
 
 
 _GL = None  # the process's one OffscreenRenderer
@@ -228,7 +228,7 @@ class Renderer:
             scene.remove_node(node)
         entry.object_light_nodes = [
             scene.add(pyrender.DirectionalLight(color=light.color, intensity=light.intensity),
-                      pose=light_pose(light.from_obj))
+                      pose=light_pose(light.from_norm))
             for light in lighting.object_lights
         ]
         for material, roughness, metallic in entry.materials:
@@ -239,8 +239,8 @@ class Renderer:
     def render(
         self,
         mesh,
-        R_obj2cam: np.ndarray,
-        t_obj2cam: np.ndarray,
+        R_norm2cam: np.ndarray,
+        t_norm2cam: np.ndarray,
         intrinsics: Intrinsics,
         style: str = "grey",
         depth_only: bool = False,
@@ -254,11 +254,11 @@ class Renderer:
         scene, cam_node, lights = entry.scene, entry.cam_node, entry.camera_lights
         cam_node.camera.fx, cam_node.camera.fy = intrinsics.fx, intrinsics.fy
         cam_node.camera.cx, cam_node.camera.cy = intrinsics.cx, intrinsics.cy
-        # object pose in an OpenGL camera; the camera pose in the world (= object) frame is its inverse
-        R_gl, t_gl = opencv_to_opengl(R_obj2cam, t_obj2cam)
+        # the pose in an OpenGL camera; the camera pose in the world (= norm) frame is its inverse
+        R_norm2gl, t_norm2gl = opencv_to_opengl(R_norm2cam, t_norm2cam)
         cam_pose = np.eye(4)
-        cam_pose[:3, :3] = R_gl.T
-        cam_pose[:3, 3] = -R_gl.T @ t_gl
+        cam_pose[:3, :3] = R_norm2gl.T
+        cam_pose[:3, 3] = -R_norm2gl.T @ t_norm2gl
         scene.set_pose(cam_node, cam_pose)
         scene.set_pose(lights[0], cam_pose)
         up_left = cam_pose.copy()
@@ -288,30 +288,30 @@ class Renderer:
         self,
         mesh,
         vp: Viewpoint,
-        size: int,
-        distance: float = VIEW_DISTANCE,
+        size_px: int,
+        distance_radii: float = VIEW_DISTANCE,
         fov_deg: float | None = None,
         style: str = "grey",
     ) -> RenderResult:
         """Render at a viewpoint, camera on the optical axis through the origin, square image."""
-        intr = Intrinsics.from_fov(size, size, fov_deg or fit_fov_deg(distance, margin=1.02))
-        R, t = viewpoint_pose(vp, distance)
-        return self.render(mesh, R, t, intr, style=style)
+        intr = Intrinsics.from_fov(size_px, size_px, fov_deg or fit_fov_deg(distance_radii, margin=1.02))
+        R_norm2cam, t_norm2cam = viewpoint_pose(vp, distance_radii)
+        return self.render(mesh, R_norm2cam, t_norm2cam, intr, style=style)
 
-    def render_grey(self, mesh, R_obj2cam: np.ndarray, distance: float, size: int) -> RenderResult:
-        """The grey view style at any rotation: the ``norm`` mesh on the optical axis at ``distance``
-        radii (the bounding sphere fits the square image of side ``size``), one depth-only pass
+    def render_grey(self, mesh, R_norm2cam: np.ndarray, distance_radii: float, size_px: int) -> RenderResult:
+        """The grey view style at any rotation: the ``norm`` mesh on the optical axis at ``distance_radii``
+        (the bounding sphere fits the square image of side ``size_px``), one depth-only pass
         shaded by :func:`shade_depth` (several times faster than a lit render on llvmpipe).
         The views and the refinement's renders (:mod:`pfs_cli.predict.refine`) both come from here."""
-        intr = Intrinsics.from_fov(size, size, fit_fov_deg(distance, margin=1.02))
-        res = self.render(mesh, R_obj2cam, np.array([0.0, 0.0, float(distance)]), intr, depth_only=True)
+        intr = Intrinsics.from_fov(size_px, size_px, fit_fov_deg(distance_radii, margin=1.02))
+        res = self.render(mesh, R_norm2cam, np.array([0.0, 0.0, float(distance_radii)]), intr, depth_only=True)
         res.color = shade_depth(res.depth, intr)
         return res
 
     def render_views(
         self,
         mesh,
-        size: int,
+        size_px: int,
         elevations_deg=DEFAULT_VIEW_ELEVATIONS_DEG,
         azimuths_deg=DEFAULT_VIEW_AZIMUTHS_DEG,
         style: str = "grey",
@@ -320,34 +320,34 @@ class Renderer:
     ) -> tuple[np.ndarray, list[Viewpoint]]:
         """The views ring: elevation-major order (all azimuths at the first elevation, then the next).
 
-        Returns ``(views (V, size, size, 3) uint8, viewpoints)``; see :meth:`render_view_list`.
+        Returns ``(views (V, size_px, size_px, 3) uint8, viewpoints)``; see :meth:`render_view_list`.
         """
         vps = [Viewpoint(a, e, 0.0) for e in elevations_deg for a in azimuths_deg]
-        return self.render_view_list(mesh, vps, size, style=style, tight=tight, supersample=supersample), vps
+        return self.render_view_list(mesh, vps, size_px, style=style, tight=tight, supersample=supersample), vps
 
-    def render_view_list(self, mesh, viewpoints, size: int, style: str = "grey", tight: bool = True, supersample: int = 2) -> np.ndarray:
+    def render_view_list(self, mesh, viewpoints, size_px: int, style: str = "grey", tight: bool = True, supersample: int = 2) -> np.ndarray:
         """Views at the given viewpoints, each looking at the origin from :data:`VIEW_DISTANCE`.
 
-        With ``tight`` each view is cropped to the object's box and resize-padded to ``size``
+        With ``tight`` each view is cropped to the object's box and resize-padded to ``size_px``
         (as the paper's views); otherwise the whole bounding sphere fits the view.
-        Returns (V, size, size, 3) uint8, black background.
+        Returns (V, size_px, size_px, 3) uint8, black background.
         """
         from PIL import Image
 
         from .images import resize_and_pad
 
-        render_size = max(size * supersample, 64)
+        render_size_px = max(size_px * supersample, 64)
         out = []
         for vp in viewpoints:
             if style == "grey":
-                res = self.render_grey(mesh, viewpoint_to_rotation(vp), VIEW_DISTANCE, render_size)
+                res = self.render_grey(mesh, viewpoint_to_rotation(vp), VIEW_DISTANCE, render_size_px)
             else:
-                res = self.render_viewpoint(mesh, vp, render_size, style=style)
+                res = self.render_viewpoint(mesh, vp, render_size_px, style=style)
             img = Image.fromarray(res.color)
             box = mask_to_bbox(res.mask) if tight else None
             if box is not None:
-                img = resize_and_pad(img, box, size)
+                img = resize_and_pad(img, box, size_px)
             else:
-                img = img.resize((size, size), Image.BILINEAR)
+                img = img.resize((size_px, size_px), Image.BILINEAR)
             out.append(np.asarray(img))
         return np.stack(out)

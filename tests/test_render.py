@@ -57,7 +57,7 @@ def test_render_into_an_off_centre_crop_matches_the_crop_of_the_projection(rende
 def test_depth_is_camera_z_in_norm_units(renderer, tmp_path):
     trimesh.creation.box(extents=[2, 2, 2]).export(tmp_path / "cube.obj")
     cube = load_mesh(tmp_path / "cube.obj", up="z")  # radius sqrt(3): half-side 1/sqrt(3) after normalising
-    res = renderer.render_viewpoint(cube, Viewpoint(0, 0, 0), 64, distance=3.0)
+    res = renderer.render_viewpoint(cube, Viewpoint(0, 0, 0), 64, distance_radii=3.0)
     assert res.depth[32, 32] == pytest.approx(3.0 - 1 / np.sqrt(3), abs=1e-3)
     assert res.depth[0, 0] == 0 and not res.mask[0, 0]
 
@@ -82,12 +82,12 @@ def test_views_are_rotated_renders_of_the_mesh(renderer, horse_path):
     """View at azimuth a == the mesh turned by -a about +Z seen from azimuth 0."""
     mesh = load_mesh(horse_path)
     a = 60.0
-    res_a = renderer.render_viewpoint(mesh, Viewpoint(a, 0, 0), 96, distance=VIEW_DISTANCE)
+    res_a = renderer.render_viewpoint(mesh, Viewpoint(a, 0, 0), 96, distance_radii=VIEW_DISTANCE)
     turned = load_mesh(horse_path)
     T = np.eye(4)
     T[:3, :3] = angle_to_rotation_z(-a)
     turned.trimesh.apply_transform(T)
-    res_0 = renderer.render_viewpoint(turned, Viewpoint(0, 0, 0), 96, distance=VIEW_DISTANCE)
+    res_0 = renderer.render_viewpoint(turned, Viewpoint(0, 0, 0), 96, distance_radii=VIEW_DISTANCE)
     assert iou(res_a.mask, res_0.mask) > 0.97
 
 
@@ -129,7 +129,7 @@ def test_lighting_applies_to_one_render_only(renderer, horse_path):
     assert np.array_equal(renderer.render(mesh, R, t, intr, style="color", lighting=default).color, plain)
     dark = Lighting((0.05,) * 3, Light(0.2), Light(0.0))
     assert renderer.render(mesh, R, t, intr, style="color", lighting=dark).color.mean() < 0.6 * plain.mean()
-    lamp = Lighting((0.05,) * 3, Light(0.2), Light(0.0), object_lights=(Light(4.0, (1.0, 0.9, 0.8), from_obj=(0, 0, 1)),),
+    lamp = Lighting((0.05,) * 3, Light(0.2), Light(0.0), object_lights=(Light(4.0, (1.0, 0.9, 0.8), from_norm=(0, 0, 1)),),
                     roughness=0.3, metallic=0.2)
     lit = renderer.render(mesh, R, t, intr, style="color", lighting=lamp).color
     assert np.abs(lit.astype(int) - plain).mean() > 0.1 * plain.mean()
@@ -137,4 +137,4 @@ def test_lighting_applies_to_one_render_only(renderer, horse_path):
     renderer.forget(mesh)
     assert np.array_equal(renderer.render(mesh, R, t, intr, style="color").color, plain)  # a fresh scene
     with pytest.raises(ValueError):
-        Lighting((0.5,) * 3, Light(1.0), Light(1.0), object_lights=(Light(1.0),))  # an object light needs from_obj
+        Lighting((0.5,) * 3, Light(1.0), Light(1.0), object_lights=(Light(1.0),))  # an object light needs from_norm

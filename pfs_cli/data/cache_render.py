@@ -93,7 +93,7 @@ def _randomise_lights(rng):
     if rng.random() < 0.7:
         d = rng.normal(size=3)
         d[2] = abs(d[2]) + 0.3  # from above, mostly
-        object_lights = (Light(rng.uniform(0.5, 2.5), from_obj=d),)
+        object_lights = (Light(rng.uniform(0.5, 2.5), from_norm=d),)
     return Lighting(ambient, *camera_lights, object_lights=object_lights)
 
 
@@ -110,7 +110,7 @@ def _photo_lights(rng):
     d[2] = abs(d[2]) + 0.5  # from above: object frame z is up
     warm = rng.uniform(-0.1, 0.1)
     colour = np.clip(np.array([1.0 + warm, 1.0, 1.0 - warm]), 0, 1)
-    key = Light(rng.uniform(2.5, 5.0), colour, from_obj=d)
+    key = Light(rng.uniform(2.5, 5.0), colour, from_norm=d)
     roughness, metallic = float(rng.uniform(0.2, 0.6)), float(rng.uniform(0.0, 0.4))
     return Lighting(ambient, fill, Light(0.0), object_lights=(key,), roughness=roughness, metallic=metallic)
 
