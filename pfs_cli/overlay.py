@@ -1,8 +1,9 @@
 """Draw a mesh in a pose over a photo, so a person can check the pose by eye.
 
 The pose comes in the ``pfs-pose/1`` record written by ``pfs predict`` (see
-docs/OUTPUT.md): an egocentric ``R_obj2cam`` + ``t_obj2cam`` with intrinsics, or an
-allocentric viewpoint + box, placed in the box with :func:`pfs_cli.camera.place_in_box`.
+docs/OUTPUT.md): an egocentric ``R_obj2cam`` + ``t_obj2cam`` (of the file's ``orig`` frame) with
+intrinsics, or an allocentric viewpoint + box, placed in the box with :func:`pfs_cli.camera.place_in_box`.
+What is drawn is the ``norm`` mesh at ``(R_norm2cam, t_norm2cam)`` (norm units).
 """
 
 from __future__ import annotations
@@ -237,21 +238,21 @@ def pose_from_record(record: dict, mesh, image_size: tuple[int, int], renderer, 
     else:
         intr = None
     if frame == "egocentric" and record.get("t_obj2cam") is not None and intr is not None:
-        R = _rotation(need("R_obj2cam"), source)
-        t = _numbers(record["t_obj2cam"], 3, "'t_obj2cam'", source)
-        if t[2] <= 0:
-            raise PoseFileError(f"{source}: 't_obj2cam' has z = {t[2]:g} <= 0: the object would be behind the camera "
+        R_orig2cam = _rotation(need("R_obj2cam"), source)  # the record's R_obj2cam is of the file's frame
+        t_orig2cam = _numbers(record["t_obj2cam"], 3, "'t_obj2cam'", source)
+        if t_orig2cam[2] <= 0:
+            raise PoseFileError(f"{source}: 't_obj2cam' has z = {t_orig2cam[2]:g} <= 0: the object would be behind the camera "
                                 "(OpenCV camera, z forward); z must be > 0")
-        R_n, t_c = mesh.pose_from_orig(R, t)
-        if t_c[2] <= 0:
-            raise PoseFileError(f"{source}: the pose puts the mesh's centre behind the camera (z = {t_c[2]:g} <= 0); "
-                                "check 't_obj2cam' and 'up'")
-        return R_n, t_c * mesh.scale, intr
+        R_norm2cam, t_norm2cam_orig_units = mesh.pose_from_orig(R_orig2cam, t_orig2cam)
+        if t_norm2cam_orig_units[2] <= 0:
+            raise PoseFileError(f"{source}: the pose puts the mesh's centre behind the camera "
+                                f"(z = {t_norm2cam_orig_units[2]:g} <= 0); check 't_obj2cam' and 'up'")
+        return R_norm2cam, t_norm2cam_orig_units * mesh.scale, intr
     bbox = _bbox(need("bbox"), source)
     if record.get("R_obj2cam") is not None and frame == "allocentric":
-        R_allo, _ = mesh.pose_from_orig(_rotation(record["R_obj2cam"], source))
+        R_norm2virt, _ = mesh.pose_from_orig(_rotation(record["R_obj2cam"], source))
     else:
-        R_allo = viewpoint_to_rotation(_viewpoint(need("viewpoint"), source))
+        R_norm2virt = viewpoint_to_rotation(_viewpoint(need("viewpoint"), source))
     intr = intr or assumed_intrinsics(*image_size)
-    R_n, t_n = place_in_box(mesh, R_allo, bbox, intr, renderer)
-    return R_n, t_n, intr
+    R_norm2cam, t_norm2cam = place_in_box(mesh, R_norm2virt, bbox, intr, renderer)
+    return R_norm2cam, t_norm2cam, intr

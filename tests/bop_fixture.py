@@ -290,14 +290,14 @@ class OraclePredictor(_StandIn):
         out = []
         for img, bbox, intr in zip(images, bboxes_xywh, intrinsics or [None] * len(images)):
             inst = self._find(img, bbox, embedding["obj_id"])
-            R = inst.R_obj2cam
+            R = inst.R_orig2cam
             if self.R_cam_offset is not None:
                 R = _value(self.R_cam_offset, inst) @ R
             if self.R_obj_offset is not None:
                 R = R @ _value(self.R_obj_offset, inst)
             if embedding["obj_id"] != inst.obj_id:
                 R = axis_angle_to_rotation([1, 0, 0], self.wrong_shape_deg) @ R
-            t = None if self.no_translation else inst.t_obj2cam + (0 if self.t_offset is None else _value(self.t_offset, inst))
+            t = None if self.no_translation else inst.t_orig2cam + (0 if self.t_offset is None else _value(self.t_offset, inst))
             out.append(_estimate(R, t, bbox, intr, {"azimuth": 1.0, "elevation": 1.0, "inplane": 1.0},
                                  "oracle: the true t of the instance the box belongs to, plus the offset"))
         self.n_predicted += len(out)

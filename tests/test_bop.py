@@ -61,7 +61,7 @@ def test_reader_counts_filters_and_projects_rotations(tiny):
     assert ds.eval_obj_ids == [OBJ_ASYM, OBJ_SYM]
     raw = json.loads((tiny.scene_dir / "scene_gt.json").read_text())
     for inst in ds.instances:
-        R = inst.R_obj2cam
+        R = inst.R_orig2cam
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
         assert np.linalg.det(R) == pytest.approx(1.0)
         R_raw = np.array(raw[str(inst.im_id)][inst.gt_index]["cam_R_m2c"]).reshape(3, 3)
@@ -69,7 +69,7 @@ def test_reader_counts_filters_and_projects_rotations(tiny):
         assert np.abs(R - R_raw).max() < 1e-2
         _, R_true, t_true = tiny.true_poses[(inst.im_id, inst.gt_index)]
         assert np.abs(R - R_true).max() < 1e-2
-        np.testing.assert_allclose(inst.t_obj2cam, t_true)
+        np.testing.assert_allclose(inst.t_orig2cam, t_true)
         np.testing.assert_allclose(inst.K, tiny.intrinsics.K)
         assert inst.bbox_xywh == inst.bbox_visib
     assert load_bop_dataset(tiny.root, min_visib=0.0).stats["n_instances"] == 8

@@ -34,13 +34,13 @@ def sample_viewpoint(rng, cfg: CacheConfig):
     return Viewpoint(a, e, i)
 
 
-def query_intrinsics(size: int, distance: float, fill: float):
-    """Square intrinsics in which the unit bounding sphere at ``distance`` spans ``fill`` of the side."""
+def query_intrinsics(size_px: int, distance_radii: float, fill: float):
+    """Square intrinsics in which the unit bounding sphere at ``distance_radii`` spans ``fill`` of the side."""
     from pfs_cli.camera import Intrinsics
 
-    half = math.tan(math.asin(min(1.0, 1.0 / distance)))  # tangent of the sphere's angular radius
-    fov = 2.0 * math.degrees(math.atan(half / fill))
-    return Intrinsics.from_fov(size, size, fov)
+    half = math.tan(math.asin(min(1.0, 1.0 / distance_radii)))  # tangent of the sphere's angular radius
+    fov_deg = 2.0 * math.degrees(math.atan(half / fill))
+    return Intrinsics.from_fov(size_px, size_px, fov_deg)
 
 
 def appearance_variant(mesh, rng, split: str = "train"):
@@ -91,26 +91,26 @@ def _randomise_lights(rng):
     ambient = np.full(3, rng.uniform(0.1, 0.6))
     object_lights = ()
     if rng.random() < 0.7:
-        d = rng.normal(size=3)
-        d[2] = abs(d[2]) + 0.3  # from above, mostly
-        object_lights = (Light(rng.uniform(0.5, 2.5), from_norm=d),)
+        from_norm = rng.normal(size=3)
+        from_norm[2] = abs(from_norm[2]) + 0.3  # from above, mostly
+        object_lights = (Light(rng.uniform(0.5, 2.5), from_norm=from_norm),)
     return Lighting(ambient, *camera_lights, object_lights=object_lights)
 
 
 def _photo_lights(rng):
     """Photo-like lights of a colour query (a :class:`pfs_cli.lighting.Lighting`): one strong key light from
-    above (object frame), a weak fill along the camera, little ambient light, and a glossier material, so
+    above (``norm`` frame), a weak fill along the camera, little ambient light, and a glossier material, so
     that the query has hard shading and specular highlights (a lab photo under one lamp) rather than the
     even light of the views."""
     from pfs_cli.lighting import Light, Lighting
 
     fill = Light(rng.uniform(0.2, 0.9))  # along the camera
     ambient = np.full(3, rng.uniform(0.05, 0.25))
-    d = rng.normal(size=3)
-    d[2] = abs(d[2]) + 0.5  # from above: object frame z is up
+    from_norm = rng.normal(size=3)
+    from_norm[2] = abs(from_norm[2]) + 0.5  # from above: the norm frame's z is up
     warm = rng.uniform(-0.1, 0.1)
     colour = np.clip(np.array([1.0 + warm, 1.0, 1.0 - warm]), 0, 1)
-    key = Light(rng.uniform(2.5, 5.0), colour, from_norm=d)
+    key = Light(rng.uniform(2.5, 5.0), colour, from_norm=from_norm)
     roughness, metallic = float(rng.uniform(0.2, 0.6)), float(rng.uniform(0.0, 0.4))
     return Lighting(ambient, fill, Light(0.0), object_lights=(key,), roughness=roughness, metallic=metallic)
 
@@ -168,12 +168,12 @@ def render_mesh_samples(entry: dict, cfg: CacheConfig, renderer=None) -> dict[st
     if os.environ.get(FAULT_ENV) == f"crash:{entry['id']}":
         os._exit(3)
     vps, kinds = [], []
-    size = cfg.query_render_px
+    size_px = cfg.query_render_px
     for j in range(cfg.n_queries):
         vp = sample_viewpoint(rng, cfg)
-        d = rng.uniform(*cfg.distance)
-        intr = query_intrinsics(size, d, rng.uniform(*cfg.object_fill))
-        R, t = viewpoint_to_rotation(vp), np.array([0.0, 0.0, d])
+        distance_radii = rng.uniform(*cfg.distance)
+        intr = query_intrinsics(size_px, distance_radii, rng.uniform(*cfg.object_fill))
+        R_norm2cam, t_norm2cam = viewpoint_to_rotation(vp), np.array([0.0, 0.0, distance_radii])
         variant, kind = appearance_variant(mesh, rng, cfg.texture_split)
         # no draw when photo_light_prob is 0: caches built before it get the same queries
         if cfg.photo_light_prob > 0 and rng.random() < cfg.photo_light_prob:
@@ -181,8 +181,8 @@ def render_mesh_samples(entry: dict, cfg: CacheConfig, renderer=None) -> dict[st
             kind += "+photo"
         else:
             lighting = _randomise_lights(rng)
-        col = renderer.render(variant, R, t, intr, style="color", lighting=lighting)
-        grey = renderer.render(mesh, R, t, intr, style="grey")
+        col = renderer.render(variant, R_norm2cam, t_norm2cam, intr, style="color", lighting=lighting)
+        grey = renderer.render(mesh, R_norm2cam, t_norm2cam, intr, style="grey")
         out[f"q{j}_color"] = col.color
         out[f"q{j}_grey"] = grey.color[..., 0]
         out[f"q{j}_mask"] = grey.mask

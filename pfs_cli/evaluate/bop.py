@@ -6,8 +6,8 @@ evaluation runner (:mod:`pfs_cli.evaluate.runner`) with :mod:`pfs_cli.evaluate.m
 are written by :mod:`pfs_cli.evaluate.report`.
 
 Frames: predictions are asked *with* the image intrinsics, so the predictor returns the egocentric
-``R_obj2cam`` of the model file's frame, the frame of BOP's ground truth: both sides are compared in that
-one frame. Meshes are loaded with ``up='z'`` (BOP models are Z up) whatever the CLI default.
+``R_obj2cam`` of the model file's frame (``R_orig2cam``), the frame of BOP's ground truth: both sides are
+compared in that one frame. Meshes are loaded with ``up='z'`` (BOP models are Z up) whatever the CLI default.
 """
 
 from __future__ import annotations
@@ -34,16 +34,17 @@ DEFAULT_T_SOURCE = (
 
 
 def _estimate_fields(est) -> tuple[np.ndarray, np.ndarray | None, dict]:
-    """A PoseEstimate asked with intrinsics -> its egocentric R (file frame), t (mm or None) and the fields recorded."""
-    R = np.asarray(est.R_obj2cam, dtype=np.float64).reshape(3, 3)
-    t = None if est.t_obj2cam is None else np.asarray(est.t_obj2cam, dtype=np.float64).reshape(3)
+    """A PoseEstimate asked with intrinsics -> its egocentric ``R_orig2cam``, ``t_orig2cam`` (mm or None) and the
+    fields recorded."""
+    R_orig2cam = np.asarray(est.R_obj2cam, dtype=np.float64).reshape(3, 3)
+    t_orig2cam = None if est.t_obj2cam is None else np.asarray(est.t_obj2cam, dtype=np.float64).reshape(3)
     extra = {
         "frame": est.frame,
         "viewpoint": est.viewpoint.as_dict(),
         "confidence": dict(est.confidence) or None,
         "t_source": est.t_note,
     }
-    return R, t, extra
+    return R_orig2cam, t_orig2cam, extra
 
 
 def _gt_viewpoint(mesh, inst: BopInstance) -> dict:
@@ -51,9 +52,9 @@ def _gt_viewpoint(mesh, inst: BopInstance) -> dict:
     from ..camera import bbox_center, egocentric_to_allocentric, ray_direction
     from ..pose import rotation_to_viewpoint
 
-    R_norm, _ = mesh.pose_from_orig(inst.R_obj2cam)
+    R_norm2cam, _ = mesh.pose_from_orig(inst.R_orig2cam)
     ray = ray_direction(bbox_center(inst.bbox_xywh), inst.K)
-    return rotation_to_viewpoint(egocentric_to_allocentric(R_norm, ray)).as_dict()
+    return rotation_to_viewpoint(egocentric_to_allocentric(R_norm2cam, ray)).as_dict()
 
 
 def _summaries(records: list[dict], objects: dict[int, BopObject], eval_ids: list[int]) -> dict:
@@ -120,14 +121,14 @@ def _photo_batches(insts: list[BopInstance], images_per_batch: int, timing: dict
 def _score(inst: BopInstance, obj: BopObject, points: np.ndarray, est, intr, gt_viewpoint: dict, root: Path,
            shape_obj_id: int) -> dict:
     """The record of one instance: ids, box, ground truth, prediction and errors (JSON-ready)."""
-    R, t, extra = _estimate_fields(est)
-    rot_plain = ev.rotation_error_deg(R, inst.R_obj2cam)
+    R_orig2cam, t_orig2cam, extra = _estimate_fields(est)
+    rot_plain = ev.rotation_error_deg(R_orig2cam, inst.R_orig2cam)
     if obj.symmetric:
-        rot = ev.symmetric_rotation_error_deg(R, inst.R_obj2cam, obj.symmetries)
-        add = ev.adds_error(R, t, inst.R_obj2cam, inst.t_obj2cam, points)
+        rot = ev.symmetric_rotation_error_deg(R_orig2cam, inst.R_orig2cam, obj.symmetries)
+        add = ev.adds_error(R_orig2cam, t_orig2cam, inst.R_orig2cam, inst.t_orig2cam, points)
     else:
         rot = rot_plain
-        add = ev.add_error(R, t, inst.R_obj2cam, inst.t_obj2cam, points)
+        add = ev.add_error(R_orig2cam, t_orig2cam, inst.R_orig2cam, inst.t_orig2cam, points)
     return {
         "key": inst.key,
         "scene_id": inst.scene_id,
@@ -139,15 +140,16 @@ def _score(inst: BopInstance, obj: BopObject, points: np.ndarray, est, intr, gt_
         "visib_fract": inst.visib_fract,
         "intrinsics": intr.as_dict(),
         "shape_obj_id": shape_obj_id,
-        "gt": {"R_obj2cam": inst.R_obj2cam.tolist(), "t_obj2cam": inst.t_obj2cam.tolist(), "viewpoint": gt_viewpoint},
-        "pred": {"R_obj2cam": R.tolist(), "t_obj2cam": None if t is None else t.tolist(), **extra},
+        "gt": {"R_obj2cam": inst.R_orig2cam.tolist(), "t_obj2cam": inst.t_orig2cam.tolist(), "viewpoint": gt_viewpoint},
+        "pred": {"R_obj2cam": R_orig2cam.tolist(), "t_obj2cam": None if t_orig2cam is None else t_orig2cam.tolist(),
+                 **extra},
         "errors": {
             "rot_deg": rot,
             "rot_plain_deg": rot_plain,
             "add": add if math.isfinite(add) else None,
             "add_metric": "ADD-S" if obj.symmetric else "ADD",
             "add_ok": bool(math.isfinite(add) and add < ev.ADD_DIAMETER_FRACTION * obj.diameter),
-            "t_err": ev.translation_error(t, inst.t_obj2cam),
+            "t_err": ev.translation_error(t_orig2cam, inst.t_orig2cam),
         },
     }
 

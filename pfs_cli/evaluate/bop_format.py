@@ -10,8 +10,9 @@ Dataset layout (https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datas
     <root>/<split>/<scene>/scene_camera.json {im_id: {cam_K (9, row-major), ...}}
     <root>/<split>/<scene>/rgb/XXXXXX.png    (or .jpg; ``gray/`` for grey-only datasets)
 
-Frames: BOP's ``cam_R_m2c``/``cam_t_m2c`` are :mod:`pfs_cli.pose`'s ``R_obj2cam``/``t_obj2cam``
-of the model file's frame (``orig``) in an OpenCV camera, t in mm. Ground-truth rotations are
+Frames: BOP's ``cam_R_m2c``/``cam_t_m2c`` are ``R_orig2cam``/``t_orig2cam`` (:class:`BopInstance`;
+``R_obj2cam``/``t_obj2cam`` of a pfs-pose/1 record): the model file's frame (``orig``) in an OpenCV
+camera, t in mm. Ground-truth rotations are
 projected to SO(3) on reading. Boxes read from a file and their assignment to instances:
 :mod:`pfs_cli.evaluate.bop_boxes`; the evaluation harness: :mod:`pfs_cli.evaluate.bop`.
 
@@ -74,8 +75,8 @@ class BopInstance:
     im_id: int
     gt_index: int  # position in the image's scene_gt.json list
     obj_id: int
-    R_obj2cam: np.ndarray  # (3, 3), projected to SO(3), model frame -> OpenCV camera
-    t_obj2cam: np.ndarray  # (3,), mm
+    R_orig2cam: np.ndarray  # (3, 3), projected to SO(3), model file frame (orig) -> OpenCV camera (cam_R_m2c)
+    t_orig2cam: np.ndarray  # (3,), mm (cam_t_m2c)
     K: np.ndarray  # (3, 3) intrinsics of this image
     rgb_path: Path
     bbox_xywh: tuple | None  # the box the predictor gets (from the chosen box source)

@@ -1,7 +1,8 @@
 """Pose metrics: small pure functions on numpy arrays (no I/O, no model, no rendering).
 
-Conventions (as :mod:`pfs_cli.pose`): ``R_obj2cam`` (3x3) and ``t_obj2cam`` (3,) map the
-object's model frame to the OpenCV camera, ``p_cam = R @ p_obj + t``; angles in degrees;
+Conventions: ``R_pred``/``R_gt`` (3x3) and ``t_pred``/``t_gt`` (3,) map the object's model frame
+(one frame for both and for the points: BOP's ``m`` of ``R_m2c``, the file's ``orig`` in
+:mod:`pfs_cli.evaluate.bop`) to the OpenCV camera, ``p_cam = R @ p_model + t``; angles in degrees;
 distances in the model's units (mm for BOP).
 
 * Rotation error: the geodesic distance ``||log(R_pred^T R_gt)||_F / sqrt(2)`` in [0, 180]

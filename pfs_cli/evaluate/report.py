@@ -325,14 +325,14 @@ def plot_per_object(summary: dict, path) -> str:
 # --- contact sheet -------------------------------------------------------------------------------
 
 
-def _overlay(image, mesh, R_obj2cam, t_obj2cam, intrinsics, renderer, color):
+def _overlay(image, mesh, R_orig2cam, t_orig2cam, intrinsics, renderer, color):
     """The mesh (file-frame pose, file units) rendered with ``intrinsics``, blended on ``image`` in ``color``."""
     from PIL import Image
 
     from ..overlay import blend_render
 
-    R_norm, t_center = mesh.pose_from_orig(R_obj2cam, t_obj2cam)
-    res = renderer.render(mesh, R_norm, t_center * mesh.scale, intrinsics, style="grey")
+    R_norm2cam, t_norm2cam_orig_units = mesh.pose_from_orig(R_orig2cam, t_orig2cam)
+    res = renderer.render(mesh, R_norm2cam, t_norm2cam_orig_units * mesh.scale, intrinsics, style="grey")
     return Image.fromarray(blend_render(np.asarray(image.convert("RGB")), res, tint=color, contour=color))
 
 
@@ -379,8 +379,8 @@ def contact_sheet(records: list[dict], meshes: dict, dataset_root, path, n: int 
                     t_p = translation_on_ray(ray_direction(bbox_center(r["bbox_xywh"]), K), float(t_gt[2]))
                 t_p = np.asarray(t_p, dtype=np.float64)
                 panels = [crop]
-                for R, t, color in ((R_p, t_p, PRED_COLOR), (R_gt, t_gt, GT_COLOR)):
-                    panels.append(_overlay(crop, mesh, R, t, intr, renderer, color))
+                for R_orig2cam, t_orig2cam, color in ((R_p, t_p, PRED_COLOR), (R_gt, t_gt, GT_COLOR)):
+                    panels.append(_overlay(crop, mesh, R_orig2cam, t_orig2cam, intr, renderer, color))
                 y = head + row * (cell + cap)
                 for c, pnl in enumerate(panels):
                     sheet.paste(pnl.convert("RGB").resize((cell, cell)), (bx + c * cell, y))

@@ -102,12 +102,13 @@ class ComparatorConfig:
 
 
 def tuple_rotations(R_true: np.ndarray, R_flip: np.ndarray, rng) -> tuple[list[np.ndarray], list[float]]:
-    """The 19 rotations of a tuple (object to camera) and their angles from the truth (180 for the flips)."""
+    """The 19 rotations of a tuple (each an ``R_norm2cam``, as ``R_true`` and ``R_flip``) and their angles from
+    the truth (180 for the flips)."""
     rots, angs = [R_true], [0.0]
-    for d in PERTURBATIONS_DEG:
+    for turn_deg in PERTURBATIONS_DEG:
         for _ in range(2):
-            rots.append(axis_angle_to_rotation(rng.normal(size=3), d) @ R_true)
-            angs.append(d)
+            rots.append(axis_angle_to_rotation(rng.normal(size=3), turn_deg) @ R_true)
+            angs.append(turn_deg)
     rots += [R_flip, axis_angle_to_rotation(rng.normal(size=3), FLIP_TURN_DEG) @ R_flip]
     angs += [180.0, 180.0]
     return rots, angs
