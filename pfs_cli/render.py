@@ -161,11 +161,13 @@ class Renderer:
         """Drop the cached scenes of ``mesh`` (every style), or all of them when ``mesh`` is None.
 
         Scenes are keyed by ``id(mesh)``: forget a mesh used only once (its scene would stay until the
-        cache is full), and forget everything before a mesh is freed and a new one loaded in a loop."""
+        cache is full), and forget everything before a mesh is freed and a new one loaded in a loop.
+        The scenes of its simplified copies (:meth:`pfs_cli.mesh.Mesh.simplified`) go with it."""
         if mesh is None:
             self._scenes.clear()
             return
-        for key in [k for k, entry in self._scenes.items() if entry.mesh is mesh]:
+        meshes = [mesh, *getattr(mesh, "_simplified", {}).values()]
+        for key in [k for k, entry in self._scenes.items() if any(entry.mesh is m for m in meshes)]:
             del self._scenes[key]
 
     def _context(self, width: int, height: int):
