@@ -40,7 +40,8 @@ def blend_render(photo_rgb: np.ndarray, render, alpha: float = 0.55, tint=OVERLA
 
 
 def render_pose(renderer, mesh, R_norm2cam, t_norm2cam, intrinsics: Intrinsics):
-    return renderer.render(mesh, R_norm2cam, t_norm2cam, intrinsics, style="grey")
+    """The grey render of the pose, of the mesh's simplified copy (:meth:`Mesh.simplified`: itself when small)."""
+    return renderer.render(mesh.simplified(), R_norm2cam, t_norm2cam, intrinsics, style="grey")
 
 
 # The longer side of an overlay (of each panel with ``side_by_side``) by default: a bigger photo is
@@ -243,14 +244,14 @@ def pose_from_record(record: dict, mesh, image_size: tuple[int, int], renderer, 
         if t_orig2cam[2] <= 0:
             raise PoseFileError(f"{source}: 't_obj2cam' has z = {t_orig2cam[2]:g} <= 0: the object would be behind the camera "
                                 "(OpenCV camera, z forward); z must be > 0")
-        R_norm2cam, t_norm2cam_orig_units = mesh.pose_from_orig(R_orig2cam, t_orig2cam)
+        R_norm2cam, t_norm2cam_orig_units = mesh.pose_to_norm_file_units(R_orig2cam, t_orig2cam)
         if t_norm2cam_orig_units[2] <= 0:
             raise PoseFileError(f"{source}: the pose puts the mesh's centre behind the camera "
                                 f"(z = {t_norm2cam_orig_units[2]:g} <= 0); check 't_obj2cam' and 'up'")
         return R_norm2cam, t_norm2cam_orig_units * mesh.scale, intr
     bbox = _bbox(need("bbox"), source)
     if record.get("R_obj2cam") is not None and frame == "allocentric":
-        R_norm2virt, _ = mesh.pose_from_orig(_rotation(record["R_obj2cam"], source))
+        R_norm2virt, _ = mesh.pose_to_norm_file_units(_rotation(record["R_obj2cam"], source))
     else:
         R_norm2virt = viewpoint_to_rotation(_viewpoint(need("viewpoint"), source))
     intr = intr or assumed_intrinsics(*image_size)

@@ -147,7 +147,7 @@ def make_tiny_bop(
             renders = []
             for oid, R, t in poses:
                 mesh = meshes[oid]
-                R_n, t_c = mesh.pose_from_orig(R, t)
+                R_n, t_c = mesh.pose_to_norm_file_units(R, t)
                 res = renderer.render(mesh, R_n, t_c * mesh.scale, intr, style="color")
                 depth_mm = np.where(res.mask, res.depth / mesh.scale, np.inf)
                 renders.append((res, depth_mm))

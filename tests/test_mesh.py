@@ -54,7 +54,7 @@ def test_pose_in_norm_frame_equals_pose_in_file_frame(asym_obj):
     R, t = m.pose_to_orig(R_n, t_c)
     orig = m.norm_to_orig(m.vertices)
     assert np.allclose(project_points(orig, R, t, K), project_points(m.vertices, R_n, t_c * m.scale, K), atol=1e-6)
-    R_back, t_back = m.pose_from_orig(R, t)
+    R_back, t_back = m.pose_to_norm_file_units(R, t)
     assert np.allclose(R_back, R_n) and np.allclose(t_back, t_c)
 
 

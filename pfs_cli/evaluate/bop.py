@@ -52,7 +52,7 @@ def _gt_viewpoint(mesh, inst: BopInstance) -> dict:
     from ..camera import bbox_center, egocentric_to_allocentric, ray_direction
     from ..pose import rotation_to_viewpoint
 
-    R_norm2cam, _ = mesh.pose_from_orig(inst.R_orig2cam)
+    R_norm2cam, _ = mesh.pose_to_norm_file_units(inst.R_orig2cam)
     ray = ray_direction(bbox_center(inst.bbox_xywh), inst.K)
     return rotation_to_viewpoint(egocentric_to_allocentric(R_norm2cam, ray)).as_dict()
 

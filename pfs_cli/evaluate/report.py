@@ -331,7 +331,7 @@ def _overlay(image, mesh, R_orig2cam, t_orig2cam, intrinsics, renderer, color):
 
     from ..overlay import blend_render
 
-    R_norm2cam, t_norm2cam_orig_units = mesh.pose_from_orig(R_orig2cam, t_orig2cam)
+    R_norm2cam, t_norm2cam_orig_units = mesh.pose_to_norm_file_units(R_orig2cam, t_orig2cam)
     res = renderer.render(mesh, R_norm2cam, t_norm2cam_orig_units * mesh.scale, intrinsics, style="grey")
     return Image.fromarray(blend_render(np.asarray(image.convert("RGB")), res, tint=color, contour=color))
 
