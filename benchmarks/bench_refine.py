@@ -46,14 +46,16 @@ def main() -> None:
     from pfs_cli.mesh import load_mesh
     from pfs_cli.pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
     from pfs_cli.predict import Predictor
-    from pfs_cli.predict.refine import RefineConfig, Refiner
+    from pfs_cli.predict.refine import RefineConfig
 
     mesh = load_mesh(ROOT / "samples" / "horse.obj")
     searches = {"no-comparator": RefineConfig(), "session8": RefineConfig(alternative_starts=0, prior_weight=0.0)}
     pred = {"none": Predictor(None, refine=False), "default": Predictor(None)}
     for name, cfg in searches.items():  # Refiners without the comparator
         p = Predictor(None)
-        p._refiner = Refiner(p.model, p.renderer, cfg, device=p.device, autocast=p._autocast)
+        # Predictor.refiner is built on first use from these public attributes
+        p.refine_config, p.comparator, p.comparator_sha256 = cfg, None, None
+        assert p.refiner.cfg is cfg and p.refiner.comparator is None
         pred[name] = p
     pred["default-bf16"] = Predictor(None, bf16=True)
     emb = pred["none"].embed_mesh(mesh)

@@ -48,14 +48,14 @@ def test_names_match_the_imagenet_state_dict_and_trunk_agrees_with_full_net():
     names = set(full.state_dict()) - {"fc.weight", "fc.bias"}
     assert names == set(sd) - {"_fc.weight", "_fc.bias"}
     full.load_imagenet(sd)
-    assert torch.equal(full._blocks[7]._depthwise_conv.weight, sd["_blocks.7._depthwise_conv.weight"])
+    assert torch.equal(full.state_dict()["_blocks.7._depthwise_conv.weight"], sd["_blocks.7._depthwise_conv.weight"])
     trunk = EfficientNetLite0(n_blocks=15)
     trunk.load_imagenet(sd)
     assert trunk.is_trunk and trunk.map_channels == 192 and not hasattr(trunk, "fc")
     full.eval(), trunk.eval()
     x = signed_norm(torch.rand(2, 3, 112, 112))
     with torch.no_grad():
-        m_full = full._blocks[:15](F.relu6(full._bn0(full._conv_stem(x))))
+        m_full = full.forward_map(x, n_blocks=15)
         m_trunk = trunk.forward_map(x)
     assert m_trunk.shape == (2, 192, 4, 4)
     assert torch.allclose(m_full, m_trunk, atol=1e-5)

@@ -88,8 +88,8 @@ def test_intrinsics_give_an_egocentric_pose_that_fills_the_box(weights, horse_pa
     jsonschema.validate(rec, SCHEMA)
     assert rec["frame"] == "egocentric" and rec["intrinsics_source"] == "given"
     mesh = load_mesh(horse_path)
-    R_n, t_c = mesh.pose_from_orig(np.array(rec["R_obj2cam"]), np.array(rec["t_obj2cam"]))
-    mask = renderer.render(mesh, R_n, t_c * mesh.scale, Intrinsics(**k)).mask
+    R_norm2cam, t_norm2cam_orig_units = mesh.pose_to_norm_file_units(np.array(rec["R_obj2cam"]), np.array(rec["t_obj2cam"]))
+    mask = renderer.render(mesh, R_norm2cam, t_norm2cam_orig_units * mesh.scale, Intrinsics(**k)).mask
     x, y, w, h = mask_to_bbox(mask)
     assert np.allclose([x + w / 2, y + h / 2], [gt["bbox"][0] + gt["bbox"][2] / 2, gt["bbox"][1] + gt["bbox"][3] / 2], atol=3)
     assert np.hypot(w, h) == pytest.approx(np.hypot(gt["bbox"][2], gt["bbox"][3]), rel=0.03)
@@ -234,32 +234,36 @@ def test_wrong_weights_files_are_refused_with_one_line(tmp_path, weights, horse_
 
 
 def test_tta_views_are_the_shifted_and_mirrored_shapes(weights, horse_path):
-    """Transform (0, no mirror) gives exactly the plain views; (s, mirror) gives, for the view at
-    azimuth a, the render at -a - s mirrored; (s, no mirror) the render at a - s (real renders).
+    """Through ``embed_mesh``: row k of a TTA embedding is the encoding of the views under transform k,
+    where transform (0, no mirror) is exactly the plain views, (s, mirror) gives, for the view at azimuth
+    a, the render at -a - s mirrored, and (s, no mirror) the render at a - s (real renders, encoded here).
     Checked for the default transforms, the 2-pass set and a set with 15 deg shifts and mirrors."""
+    import torch
+
     from pfs_cli.mesh import load_mesh
     from pfs_cli.model import decode
     from pfs_cli.pose import Viewpoint
     from pfs_cli.predict import Predictor
 
-    p = Predictor(weights["a"])
     mesh = load_mesh(horse_path)
-    cfg = p.config
-    to_u8 = lambda t: (t.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)  # noqa: E731
-    plain = p.renderer.render_view_list(mesh, [Viewpoint(a, e, 0) for a, e in zip(cfg.view_azimuths_deg,
-                                                                                  cfg.view_elevations_deg)], 32)
     for transforms in (decode.TTA_TRANSFORMS, decode.tta_transforms(2),
                        ((0.0, False), (15.0, False), (0.0, True), (45.0, True))):
-        x = p._tta_views(mesh, transforms)
-        assert x.shape == (len(transforms), 12, 3, 32, 32)
-        assert transforms[0] == (0.0, False)
-        assert all(np.array_equal(to_u8(x[0, v]), plain[v]) for v in range(12))
-        for k, (shift, flip) in enumerate(transforms[1:], start=1):
-            for v in (1, 8):  # azimuths 60 (elevation 0) and 120 (elevation 30)
-                a, e = cfg.view_azimuths_deg[v], cfg.view_elevations_deg[v]
-                src = (-a if flip else a) - shift
-                want = p.renderer.render_view_list(mesh, [Viewpoint(src, e, 0)], 32)[0]
-                assert np.array_equal(to_u8(x[k, v]), want[:, ::-1] if flip else want), (shift, flip, v)
+        p = Predictor(weights["a"], tta=transforms, refine=False)
+        cfg = p.config
+        assert p.transforms == tuple(transforms) and transforms[0] == (0.0, False)
+        views = []
+        for shift, flip in transforms:
+            vps = [Viewpoint((-a if flip else a) - shift, e, 0) for a, e in zip(cfg.view_azimuths_deg,
+                                                                                 cfg.view_elevations_deg)]
+            v = p.renderer.render_view_list(mesh, vps, cfg.view_size_px)
+            views.append(v[:, :, ::-1] if flip else v)
+        x = torch.from_numpy(np.ascontiguousarray(np.stack(views))).permute(0, 1, 4, 2, 3).float().div_(255.0)
+        assert x.shape == (len(transforms), 12, 3, cfg.view_size_px, cfg.view_size_px)
+        with torch.inference_mode():
+            want = p.model.encode_shape(x.contiguous()).float().numpy()
+        emb = p.embed_mesh(mesh)
+        assert emb.feature.shape == want.shape
+        np.testing.assert_allclose(emb.feature, want, rtol=0, atol=1e-5, err_msg=str(transforms))
 
 
 def test_tta_embedding_holds_a_row_per_transform_and_no_tta_uses_the_first(tmp_path, weights, horse_path):

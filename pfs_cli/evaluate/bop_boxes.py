@@ -12,7 +12,7 @@ from collections import defaultdict
 from dataclasses import replace
 from pathlib import Path
 
-from .bop_format import BopError, BopInstance, _box, _read_json
+from .bop_format import BopError, BopInstance, parse_box, read_json
 
 DETECTION_MATCH_IOU = 0.1  # a box from a file is given to the GT instance it overlaps most, if IoU >= this
 
@@ -32,7 +32,7 @@ def read_box_file(path: str | os.PathLike) -> list[dict]:
     ``{scene_id, im_id | image_id, obj_id | category_id, bbox | bbox_xywh: [x, y, w, h], score?, gt_index?}``
     (BOP's detection format is accepted as is). Returns normalised dicts."""
     path = Path(path)
-    data = _read_json(path, "the boxes to evaluate with")
+    data = read_json(path, "the boxes to evaluate with")
     if isinstance(data, dict) and isinstance(data.get("boxes"), list):
         data = data["boxes"]
     if not isinstance(data, list):
@@ -51,7 +51,7 @@ def read_box_file(path: str | os.PathLike) -> list[dict]:
         raw = d.get("bbox", d.get("bbox_xywh"))
         if raw is None:
             raise BopError(f"{path}: {where}: has no bbox [x, y, w, h]")
-        bbox = _box(raw, path, where, "bbox")
+        bbox = parse_box(raw, path, where, "bbox")
         if bbox is None:
             continue
         score = float(d["score"]) if d.get("score") is not None else None

@@ -108,7 +108,8 @@ class BopDataset:
 # --- reading -------------------------------------------------------------------------------------
 
 
-def _read_json(path: Path, what: str):
+def read_json(path: Path, what: str):
+    """The JSON of a dataset file (``what`` it holds, for the message), else one BopError naming the file."""
     if not path.is_file():
         raise BopError(f"{path}: missing ({what})")
     try:
@@ -133,7 +134,7 @@ def _numbers(value, n: int, path: Path, where: str, name: str) -> np.ndarray:
     return a
 
 
-def _box(value, path: Path, where: str, name: str) -> tuple | None:
+def parse_box(value, path: Path, where: str, name: str) -> tuple | None:
     """A BOP box [x, y, w, h] -> tuple of floats; None for BOP's "not visible" boxes (w or h <= 0)."""
     a = _numbers(value, 4, path, where, name)
     if a[2] <= 0 or a[3] <= 0:
@@ -152,7 +153,7 @@ def read_models_info(root: str | os.PathLike) -> dict[int, BopObject]:
     """``models/models_info.json`` -> {obj_id: BopObject}. Objects whose .ply is missing are left out."""
     root = Path(root)
     path = root / "models" / "models_info.json"
-    info = _read_json(path, "the object models' diameters and symmetries")
+    info = read_json(path, "the object models' diameters and symmetries")
     if not isinstance(info, dict) or not info:
         raise BopError(f"{path}: expected a non-empty object {{obj_id: {{diameter: ...}}}}")
     out = {}
@@ -223,11 +224,11 @@ def read_scene(scene_dir: Path, need_info: bool = True) -> list[BopInstance]:
     """All annotated instances of one scene, with ``bbox_xywh`` not yet chosen (None)."""
     scene_id = int(scene_dir.name)
     gt_path = scene_dir / "scene_gt.json"
-    gt = _read_json(gt_path, "the ground-truth poses")
+    gt = read_json(gt_path, "the ground-truth poses")
     cam_path = scene_dir / "scene_camera.json"
-    cam = _read_json(cam_path, "the camera intrinsics cam_K per image")
+    cam = read_json(cam_path, "the camera intrinsics cam_K per image")
     info_path = scene_dir / "scene_gt_info.json"
-    info = _read_json(info_path, "boxes and visible fractions") if (need_info or info_path.is_file()) else None
+    info = read_json(info_path, "boxes and visible fractions") if (need_info or info_path.is_file()) else None
     for path, d in ((gt_path, gt), (cam_path, cam), (info_path, info)):
         if d is not None and not isinstance(d, dict):
             raise BopError(f"{path}: expected an object keyed by image id, got a {type(d).__name__}")
@@ -273,9 +274,9 @@ def read_scene(scene_dir: Path, need_info: bool = True) -> list[BopInstance]:
                 if not isinstance(e, dict):
                     raise BopError(f"{info_path}: {where}: expected an object")
                 if "bbox_obj" in e:
-                    bbox_obj = _box(e["bbox_obj"], info_path, where, "bbox_obj")
+                    bbox_obj = parse_box(e["bbox_obj"], info_path, where, "bbox_obj")
                 if "bbox_visib" in e:
-                    bbox_visib = _box(e["bbox_visib"], info_path, where, "bbox_visib")
+                    bbox_visib = parse_box(e["bbox_visib"], info_path, where, "bbox_visib")
                 if "visib_fract" in e:
                     visib = float(_numbers(e["visib_fract"], 1, info_path, where, "visib_fract")[0])
             out.append(
