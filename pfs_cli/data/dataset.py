@@ -1,7 +1,7 @@
 """A torch Dataset that composes training samples on the fly from the sample cache.
 
 Geometry of the augmentations (pfs-v1, :mod:`pfs_cli.pose`; ``S = diag(-1, 1, 1)``, ``Rz(d)``
-the rotation by ``d`` about the object's +Z):
+the rotation by ``d`` about the ``norm`` frame's +Z, up):
 
 * **Shape azimuth randomisation** by ``k`` grid steps, ``d = k * step``: the network is shown the
   shape ``M' = Rz(d) M`` with the *same* query image. A camera at azimuth ``a`` of ``M`` is at
