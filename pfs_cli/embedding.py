@@ -54,6 +54,31 @@ class EmbeddingError(PfsError):
     """An embedding file that cannot be used with these weights."""
 
 
+BANK_FORMAT = "pfs-templates/1"
+
+
+@dataclass
+class TemplateBank:
+    """The refinement's templates of one shape (:mod:`pfs_cli.predict.templates` makes and searches them):
+    grey renders at a grid of viewpoints (in-plane 0), kept as their unit score features."""
+
+    azimuths_deg: np.ndarray  # [A] the azimuth ring, ascending, evenly spaced over 360
+    elevations_deg: np.ndarray  # [E] ascending
+    features: np.ndarray  # [E * A, D] float16, unit rows, elevation-major (row e * A + a)
+    # BANK_FORMAT, the scorer ("comparator" or "match features"), the comparator's sha256 (or None),
+    # distance_radii and render_px of the renders, features_sha256
+    meta: dict
+
+    @property
+    def n_templates(self) -> int:
+        return int(self.features.shape[0])
+
+
+def features_sha256(features: np.ndarray) -> str:
+    """sha256 of a template bank's float16 little-endian C-order bytes."""
+    return hashlib.sha256(np.ascontiguousarray(features, dtype="<f2").tobytes()).hexdigest()
+
+
 @dataclass
 class ShapeEmbedding:
     feature: np.ndarray | None  # (D,) or (T, D) with meta["tta"] float32; None for the shape-less encoder
@@ -62,6 +87,8 @@ class ShapeEmbedding:
     path: Path | None = field(default=None, compare=False)  # the file it was loaded from, if any
     # warnings already printed about it (Predictor.check_embedding warns once, not once per call)
     warned: set = field(default_factory=set, repr=False, compare=False)
+    # the refinement's template bank, when made (pfs_cli.predict.templates); saved in the file beside the feature
+    templates: TemplateBank | None = field(default=None, repr=False, compare=False)
 
     @property
     def weights_sha256(self) -> str:
@@ -115,8 +142,17 @@ def save_embedding(emb: ShapeEmbedding, path: str | os.PathLike) -> Path:
         raise EmbeddingError(f"{path}: embedding files end in .npz; choose an .npz output path")
     feature = np.zeros(0, np.float32) if emb.feature is None else np.asarray(emb.feature, np.float32)
     meta_dict = {**emb.meta, FEATURE_SHA256_KEY: feature_sha256(feature)}
-    meta = np.frombuffer(json.dumps(meta_dict).encode("utf-8"), dtype=np.uint8)
-    write_npz_atomic(path, {"feature": feature, "meta": meta}, compressed=False)
+    arrays = {"feature": feature}
+    if emb.templates is not None:
+        b = emb.templates
+        meta_dict["templates"] = {**b.meta, "features_sha256": features_sha256(b.features),
+                                  "azimuths_deg": [float(a) for a in b.azimuths_deg],
+                                  "elevations_deg": [float(e) for e in b.elevations_deg]}
+        arrays["template_features"] = np.ascontiguousarray(b.features, dtype=np.float16)
+    else:
+        meta_dict.pop("templates", None)
+    arrays["meta"] = np.frombuffer(json.dumps(meta_dict).encode("utf-8"), dtype=np.uint8)
+    write_npz_atomic(path, arrays, compressed=False)
     return path
 
 
@@ -131,7 +167,7 @@ def load_embedding(path: str | os.PathLike) -> ShapeEmbedding:
         raise EmbeddingError(f"{path}: no such embedding file")
     try:
         with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in ("feature", "meta") if k in z.files}
+            arrays = {k: z[k] for k in ("feature", "meta", "template_features") if k in z.files}
     except Exception as e:
         raise EmbeddingError(f"{path}: not a pfs embedding file ({type(e).__name__}); make one with `pfs embed-shape`") from None
     if "meta" not in arrays:
@@ -151,9 +187,10 @@ def load_embedding(path: str | os.PathLike) -> ShapeEmbedding:
             raise _Invalid("it has no feature array")
         _check_meta(meta)
         feature = _check_feature(arrays["feature"], meta)
+        templates = _check_templates(arrays.get("template_features"), meta)
     except _Invalid as e:
         raise EmbeddingError(f"{path}: {e}; re-create it with `pfs embed-shape MESH --out {path}`") from None
-    return ShapeEmbedding(None if feature.size == 0 else feature, meta, path=path)
+    return ShapeEmbedding(None if feature.size == 0 else feature, meta, path=path, templates=templates)
 
 
 # -- checks ----------------------------------------------------------------------------------------
@@ -288,6 +325,35 @@ def _check_feature(raw: np.ndarray, meta: dict) -> np.ndarray:
         if rms.min() < FEATURE_RMS_MIN:
             raise _Invalid(f"its feature has a row of zeros (RMS {rms.min():.3g}), no encoder's output")
     return feature
+
+
+def _check_templates(raw: np.ndarray | None, meta: dict) -> TemplateBank | None:
+    """The template bank of a file (None when it holds none), checked against ``meta["templates"]``."""
+    t = meta.get("templates")
+    if raw is None and t is None:
+        return None
+    if raw is None or not isinstance(t, dict):
+        raise _Invalid("its template bank lacks its " + ("features" if raw is None else "meta entry"))
+    if t.get("format") != BANK_FORMAT:
+        raise _Invalid(f"its templates are not {BANK_FORMAT}")
+    az, el = t.get("azimuths_deg"), t.get("elevations_deg")
+    if not (_numbers(az) and az and _numbers(el) and el):
+        raise _Invalid("its templates' azimuths_deg and elevations_deg are not lists of finite numbers")
+    if raw.dtype != np.float16 or raw.ndim != 2 or raw.shape[0] != len(az) * len(el) or raw.shape[1] < 1:
+        raise _Invalid(f"its template features are a {raw.dtype} array of shape {list(raw.shape)}, not float16 "
+                       f"[{len(az) * len(el)}, D]")
+    if not np.isfinite(raw).all():
+        raise _Invalid("its template features hold NaN or infinite values")
+    norms = np.linalg.norm(raw.astype(np.float32), axis=1)
+    if np.abs(norms - 1.0).max() > 1e-2:
+        raise _Invalid("its template features are not unit rows")
+    if t.get("features_sha256") != features_sha256(raw):
+        raise _Invalid("its template features do not match the features_sha256 recorded when it was written "
+                       "(edited or corrupt)")
+    for key in ("scorer", "distance_radii", "render_px"):
+        if key not in t:
+            raise _Invalid(f"its templates lack {key}")
+    return TemplateBank(np.asarray(az, float), np.asarray(el, float), raw, dict(t))
 
 
 def is_embedding_path(path: str | os.PathLike) -> bool:

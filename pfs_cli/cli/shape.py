@@ -136,9 +136,13 @@ def embed_shape_cmd(
     bf16: Bf16Opt = False,
     tta: TtaOpt = True,
     tta_passes: TtaPassesOpt = 8,
+    refine: Annotated[bool, typer.Option("--refine/--no-refine", help="Also render the refinement's template bank "
+                                         "(the mesh over a viewpoint grid, kept as features) into the file, so "
+                                         "predict refines without rendering it per run.")] = True,
     as_json: JsonOpt = False,
 ):
-    """Encode a mesh once (views or points) and save its shape embedding, for many predictions."""
+    """Encode a mesh once (views or points, and the refinement's template bank) and save its shape embedding,
+    for many predictions."""
     import time
 
     from ..embedding import save_embedding
@@ -151,7 +155,7 @@ def embed_shape_cmd(
     from ..io import check_output_file
 
     check_output_file(out, "--out")  # before the work
-    predictor = make_predictor(weights, bf16, tta=tta, tta_passes=tta_passes)
+    predictor = make_predictor(weights, bf16, tta=tta, tta_passes=tta_passes, refine=refine)
     t0 = time.perf_counter()
     mesh = load_mesh(mesh_path, up=up)
     emb = predictor.embed_mesh(mesh)
@@ -159,11 +163,13 @@ def embed_shape_cmd(
     dt = time.perf_counter() - t0
     info = {"embedding": str(out), "mesh": str(mesh_path), "mesh_sha256": mesh.sha256, "weights": predictor.weights_id,
             "encoder": predictor.config.encoder, "dim": 0 if emb.feature is None else int(emb.feature.shape[-1]),
-            "tta_transforms": len(emb.meta.get("tta", [])) or 1, "seconds": round(dt, 3)}
+            "tta_transforms": len(emb.meta.get("tta", [])) or 1,
+            "templates": 0 if emb.templates is None else emb.templates.n_templates, "seconds": round(dt, 3)}
     if as_json:
         print(json.dumps(info))
     else:
-        stderr_console().print(f"[green]wrote[/] {out} ({info['encoder']}, {info['dim']} values) in {dt:.2f} s")
+        bank = f", {info['templates']} templates" if info["templates"] else ""
+        stderr_console().print(f"[green]wrote[/] {out} ({info['encoder']}, {info['dim']} values{bank}) in {dt:.2f} s")
 
 
 @app.command("overlay")

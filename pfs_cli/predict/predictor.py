@@ -129,7 +129,8 @@ class Predictor:
     def refiner(self):
         if self._refiner is None:
             self._refiner = Refiner(self.model, self.renderer, self.refine_config, device=self.device,
-                                    autocast=self._autocast, comparator=self.comparator)
+                                    autocast=self._autocast, comparator=self.comparator,
+                                    comparator_sha256=self.comparator_sha256)
         return self._refiner
 
     # -- shape ------------------------------------------------------------------------------
@@ -191,7 +192,32 @@ class Predictor:
             with torch.inference_mode(), self._autocast():
                 feature = self.model.encode_shape(x.to(self.device)).float().cpu().numpy()
             feature = feature if "tta" in meta else feature[0]
-        return ShapeEmbedding(feature, meta, mesh=mesh)
+        emb = ShapeEmbedding(feature, meta, mesh=mesh)
+        if mesh is not None:
+            self.templates_for(emb, mesh)
+        return emb
+
+    def templates_for(self, emb: ShapeEmbedding, mesh):
+        """The embedding's template bank (:mod:`pfs_cli.predict.templates`) when this predictor refines with
+        one: the one it holds if it fits this refinement (its scorer, the comparator's sha256 and the grid),
+        else made now from ``mesh`` and kept on it. None when refinement is off or does not search a bank."""
+        if not self.refine or self.refine_config.search != "bank" or mesh is None:
+            return None
+        from .templates import bank_grid
+
+        b, cfg = emb.templates, self.refine_config
+        if b is not None:
+            az, el = bank_grid(cfg.bank_azimuth_step_deg, cfg.bank_elevations_deg)
+            fits = (b.meta.get("scorer") == self.refiner.scorer_name
+                    and b.meta.get("comparator_sha256") == self.refiner.comparator_sha256
+                    and float(b.meta.get("distance_radii", -1)) == float(cfg.distance_radii)
+                    and int(b.meta.get("render_px", -1)) == int(cfg.render_px)
+                    and np.array_equal(np.round(b.azimuths_deg, 6), np.round(az, 6))
+                    and np.array_equal(np.round(b.elevations_deg, 6), np.round(el, 6)))
+            if fits:
+                return b
+        emb.templates = self.refiner.build_bank(mesh)
+        return emb.templates
 
     def _tta_views(self, mesh, transforms):
         """Views [T, V, 3, S, S] of the shape under each TTA transform, selected from one grid of renders
@@ -390,20 +416,29 @@ class Predictor:
             rec, vp, refinement = dec.record(j), dec.viewpoint(j), None
             rec["alternatives"] = rec["alternatives"][:top_k]
             if mesh is not None:
-                vp, refinement = self._refine(mesh, x[j].float().cpu(), dec, j, bboxes[j], intrinsics[j])
+                vp, refinement = self._refine(mesh, emb, x[j].float().cpu(), dec, j, bboxes[j], intrinsics[j])
             est = self._place(vp, rec, bboxes[j], intrinsics[j], emb, emb.mesh_frame[0])
             est.refinement = refinement
             results.append(est)
         return results
 
-    def _refine(self, mesh, crop, dec, j: int, bbox, intr) -> tuple[Viewpoint, dict]:
-        """Refine sample ``j`` of the decoded batch ``dec`` (its viewpoint, alternatives and bin beliefs)."""
+    def _refine(self, mesh, emb, crop, dec, j: int, bbox, intr) -> tuple[Viewpoint, dict]:
+        """Refine sample ``j`` of the decoded batch ``dec`` (its viewpoint, alternatives and bin beliefs):
+        the global search of the embedding's template bank and the polish, or the climbs (``search: climb``)."""
         t0 = time.perf_counter()
-        r = self.refiner.refine_decoded(mesh, crop, dec, j, distance_from_box(bbox, intr, self.refiner.cfg.distance_radii))
-        return r.viewpoint, {"network_viewpoint": dec.viewpoint(j).as_dict(), "start": r.start,
-                             "score": round(r.score, 4), "network_score": round(r.start_score, 4),
-                             "log_prior": round(r.log_prior, 4), "scorer": r.scorer,
-                             "renders": r.renders, "seconds": round(time.perf_counter() - t0, 3)}
+        distance = distance_from_box(bbox, intr, self.refiner.cfg.distance_radii)
+        bank = self.templates_for(emb, mesh)
+        if bank is not None:
+            r = self.refiner.refine_with_bank(mesh, crop, bank, dec, j, distance)
+        else:
+            r = self.refiner.refine_decoded(mesh, crop, dec, j, distance)
+        out = {"network_viewpoint": dec.viewpoint(j).as_dict(), "start": r.start,
+               "score": round(r.score, 4), "network_score": round(r.start_score, 4),
+               "log_prior": round(r.log_prior, 4), "scorer": r.scorer,
+               "renders": r.renders, "seconds": round(time.perf_counter() - t0, 3)}
+        if r.search is not None:
+            out["search"] = r.search
+        return r.viewpoint, out
 
     def _place(self, vp, rec, bbox, intr, emb, R_orig2canon) -> PoseEstimate:
         R_allo = viewpoint_to_rotation(vp)

@@ -69,8 +69,21 @@ class RefineConfig:
     # comparator's score alone.
     polish_prior_weight: float = 0.1
     # Camera distance in bounding-sphere radii when it cannot be told from intrinsics and the box
-    # (the middle of the training caches' 2.2-5).
+    # (the middle of the training caches' 2.2-5); the template bank is rendered at it.
     distance_radii: float = 3.5
+    # The template bank (pfs_cli.predict.templates), made once per shape: the azimuth ring's step and the
+    # elevations of its rings; the query is turned through in-plane angles ``search_inplane_step_deg`` apart.
+    bank_azimuth_step_deg: float = 15.0
+    bank_elevations_deg: tuple[float, ...] = (-30.0, -15.0, 0.0, 15.0, 30.0, 45.0, 60.0, 75.0)
+    search_inplane_step_deg: float = 15.0
+    # The global search ranks cells by template score + search_belief_weight x the network's smooth log
+    # belief, keeps ``polish_candidates`` cells at least ``candidate_min_sep_deg`` apart and polishes each.
+    search_belief_weight: float = 0.1
+    polish_candidates: int = 2
+    candidate_min_sep_deg: float = 25.0
+    # "bank": the global search over the template bank, then the polish of its candidates; "climb": the
+    # greedy climbs from the network's starts (sessions 8-17), kept to compare.
+    search: str = "bank"
 
     def __post_init__(self):
         if not self.steps_deg or any(not s > 0 for s in self.steps_deg):
@@ -81,6 +94,14 @@ class RefineConfig:
             raise ValueError(f"comparator_use must be 'search' or 'polish', got {self.comparator_use!r}")
         if self.alternative_starts < 0 or self.prior_weight < 0 or self.polish_prior_weight < 0:
             raise ValueError("alternative_starts, prior_weight and polish_prior_weight must be >= 0")
+        if self.search not in ("bank", "climb"):
+            raise ValueError(f"search must be 'bank' or 'climb', got {self.search!r}")
+        if not 0 < self.bank_azimuth_step_deg <= 90 or not 0 < self.search_inplane_step_deg <= 90:
+            raise ValueError("bank_azimuth_step_deg and search_inplane_step_deg must be in (0, 90]")
+        if not self.bank_elevations_deg or any(not -90 <= e <= 90 for e in self.bank_elevations_deg):
+            raise ValueError(f"bank_elevations_deg must be in [-90, 90], got {self.bank_elevations_deg}")
+        if self.polish_candidates < 1 or self.search_belief_weight < 0:
+            raise ValueError("polish_candidates >= 1 and search_belief_weight >= 0 are needed")
 
     @classmethod
     def from_dict(cls, d: dict | None, source: str = "refine settings") -> "RefineConfig":
@@ -116,6 +137,7 @@ class RefineResult:
     # what scored: "match features" (the network's), "comparator" (the whole search) or
     # "match features + comparator polish" (``score`` is then the comparator's)
     scorer: str = "match features"
+    search: dict | None = None  # what the template search found (templates.SearchResult.as_dict), or None
 
 
 def can_refine(config) -> bool:
@@ -159,13 +181,16 @@ class Refiner:
     """Scores renders of a mesh against a query crop with a PoseNet's match encoder."""
 
     def __init__(self, model, renderer, config: RefineConfig | None = None, device: str = "cpu",
-                 autocast=None, comparator=None):
+                 autocast=None, comparator=None, comparator_sha256: str | None = None):
         if not can_refine(model.config):
             raise ValueError("refinement needs a model with match_encoder 'effnet_lite0'")
         self.model, self.renderer, self.device = model, renderer, device
         # a fine-tuned :class:`pfs_cli.model.encoders.MatchComparator` for the scores, or None: the
         # network's own match features
         self.comparator = comparator
+        self.comparator_sha256 = comparator_sha256 if comparator is not None else None
+        # what the template bank's features and the polish score with
+        self.scorer_name = "comparator" if comparator is not None else "match features"
         self.cfg = config or RefineConfig()
         self.crop_context = float(model.config.crop_context)
         self.crop_px = int(model.config.image_size_px)
@@ -223,6 +248,59 @@ class Refiner:
         with ``top_k >= ALTERNATIVES_CONSIDERED``): its viewpoint, its alternatives and its bin beliefs."""
         return self.refine(mesh, query, dec.viewpoint(j), distance, alternatives=dec.alternatives(j),
                            log_prior=lambda v: dec.log_prior(j, v), log_belief=lambda v: dec.log_belief(j, v))
+
+    def build_bank(self, mesh):
+        """The template bank of ``mesh`` at this config's grid (:func:`pfs_cli.predict.templates.build_bank`)."""
+        from .templates import build_bank
+
+        return build_bank(self, mesh, self.cfg.bank_azimuth_step_deg, self.cfg.bank_elevations_deg)
+
+    def refine_with_bank(self, mesh, query, bank, dec, j: int, distance: float | None = None) -> RefineResult:
+        """Refine sample ``j`` of a decoded batch by the global search over ``bank`` (its template bank),
+        then the polish of the search's candidates: climbs of the score (the bank's scorer) + polish_prior_weight
+        x the network's smooth belief, at ``polish_steps_deg``; the best polished candidate wins. The query
+        crop ``query`` [3, S, S] is in [0, 1]."""
+        from .templates import rotate_crops, search_bank
+
+        cfg = self.cfg
+        distance = float(distance or cfg.distance_radii)
+        n_in = max(1, int(round(360.0 / cfg.search_inplane_step_deg)))
+        inplane = np.array([((k * 360.0 / n_in) + 180.0) % 360.0 - 180.0 for k in range(n_in)])
+        q_turned = self.features(rotate_crops(query, -inplane)).numpy()
+        probs = [p[j] for p in dec.bin_probs] if dec.bin_probs else None
+        sr = search_bank(bank, q_turned, inplane, probs, cfg.search_belief_weight, cfg.polish_candidates,
+                         cfg.candidate_min_sep_deg)
+        q = self.features(query[None].float())[0]
+        renders = 0
+        w = cfg.polish_prior_weight if dec.bin_probs else 0.0
+
+        def score(rotations):
+            nonlocal renders
+            renders += len(rotations)
+            return (self.features(self.render_crops(mesh, rotations, distance)) @ q).numpy()
+
+        def belief(rotations):
+            return np.array([dec.log_belief(j, rotation_to_viewpoint(x)) for x in rotations]) if w > 0 \
+                else np.zeros(len(rotations))
+
+        def total(rotations):
+            return score(rotations) + w * belief(rotations)
+
+        starts = [viewpoint_to_rotation(v) for v, _, _ in sr.candidates]
+        network_R = viewpoint_to_rotation(dec.viewpoint(j))
+        first = total(starts + [network_R])
+        network_score = float(first[-1] - w * belief([network_R])[0])
+        best = None
+        for n, (R, t) in enumerate(zip(starts, first[:-1])):
+            if cfg.polish_steps_deg:
+                R, t = self._climb(R, float(t), total, cfg.polish_steps_deg, grid_first=False)
+            if best is None or t > best[0]:
+                best = (float(t), R, n)
+        t, R, n = best
+        s = t - w * float(belief([R])[0])
+        return RefineResult(rotation_to_viewpoint(R), s, f"search candidate {n + 1}", network_score, renders,
+                            float(dec.log_prior(j, rotation_to_viewpoint(R))), f"{self.scorer_name} (template search)",
+                            search=sr.as_dict())
 
     def refine(self, mesh, query, start: Viewpoint, distance: float | None = None, alternatives=(),
                log_prior=None, log_belief=None) -> RefineResult:

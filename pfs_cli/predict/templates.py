@@ -1,0 +1,161 @@
+"""The template bank and the global search: render the mesh once per shape, search every viewpoint per photo.
+
+A **template** is a grey render of the norm mesh at one viewpoint of a grid (azimuth x elevation, in-plane
+0), framed like the network's crop of the render's box, kept only as its unit score features (the
+comparator's when the weights ship one, else the match encoder's: ``Refiner.features``), float16. The
+**bank** is all of them; it is made once per shape (:func:`build_bank`) and stored in the shape embedding
+(``pfs embed-shape``), tied to the weights' and the comparator's hashes.
+
+The **global search** (:func:`search_bank`) scores every template against the query crop turned through a
+ring of in-plane angles (the query is rotated, the templates are not re-rendered: a turn of the image about
+the crop centre is a turn of the camera about its optical axis), in one matrix product, adds the network's
+smooth log belief of each (azimuth, elevation, in-plane) cell, and keeps the best cells that lie at least
+``candidate_min_sep_deg`` apart (distinct basins: a front/back flip is a cell of its own). Each candidate's
+angles are then refined below the grid step by a parabola through its neighbours' totals (no renders). The
+search reports the best cell, its score, the runner-up in another basin and the margin between them.
+
+The rendered **polish** (:class:`pfs_cli.predict.refine.Refiner`'s climb) then starts from the candidates.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..embedding import BANK_FORMAT, TemplateBank, features_sha256
+from ..pose import ANGLE_RANGES, Viewpoint, geodesic_error_deg, viewpoint_to_rotation, wrap_deg
+
+def bank_grid(azimuth_step_deg: float, elevations_deg) -> tuple[np.ndarray, np.ndarray]:
+    n = int(round(360.0 / float(azimuth_step_deg)))
+    return np.arange(n) * (360.0 / n), np.asarray(sorted(float(e) for e in elevations_deg))
+
+
+def build_bank(refiner, mesh, azimuth_step_deg: float, elevations_deg, batch: int = 48) -> TemplateBank:
+    """Render and encode the templates of ``mesh`` (a loaded Mesh) with a :class:`Refiner`'s renderer and
+    scorer, at its default camera distance."""
+    azimuths, elevations = bank_grid(azimuth_step_deg, elevations_deg)
+    vps = [Viewpoint(float(a), float(e), 0.0) for e in elevations for a in azimuths]
+    distance = float(refiner.cfg.distance_radii)
+    rows = []
+    for s in range(0, len(vps), batch):
+        crops = refiner.render_crops(mesh, [viewpoint_to_rotation(v) for v in vps[s : s + batch]], distance)
+        rows.append(refiner.features(crops).numpy())
+    features = np.concatenate(rows).astype(np.float16)
+    meta = {"format": BANK_FORMAT, "scorer": refiner.scorer_name, "comparator_sha256": refiner.comparator_sha256,
+            "distance_radii": distance, "render_px": int(refiner.cfg.render_px),
+            "features_sha256": features_sha256(features)}
+    return TemplateBank(azimuths, elevations, features, meta)
+
+
+def rotate_crops(crop, angles_deg):
+    """A crop [3, S, S] turned about its centre by each angle: [K, 3, S, S]. The turn by ``a`` is what the
+    camera sees when it turns by in-plane ``-a`` (pfs-v1: ``viewpoint_to_rotation``), so turning a query by
+    ``-inplane`` brings a view at that in-plane angle to the templates' in-plane 0. Outside the crop: its
+    border pixels repeated (zeros leave dark corners that no template has: the true cell's comparator score
+    fell from 0.71 to 0.47 on a textured horse turned 25 deg, and from 0.69 to 0.26 at 45 deg)."""
+    import torch
+    import torch.nn.functional as F
+
+    a = torch.tensor(np.radians(np.asarray(angles_deg, dtype=np.float64)), dtype=torch.float32)
+    c, s = torch.cos(a), torch.sin(a)
+    # affine_grid maps output to input coordinates (x right, y down in normalised units)
+    theta = torch.stack([torch.stack([c, -s, torch.zeros_like(a)], 1), torch.stack([s, c, torch.zeros_like(a)], 1)], 1)
+    x = crop[None].float().expand(len(a), -1, -1, -1)
+    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+    return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+
+
+def _belief_terms(bin_probs_row, name: str, values_deg) -> np.ndarray:
+    """log of one angle's bin probabilities interpolated linearly between bin centres at ``values_deg``
+    (circular for azimuth and in-plane, held at the ends for elevation): the terms of
+    :meth:`pfs_cli.model.decode.DecodedViewpoints.log_belief`, vectorised."""
+    row = np.asarray(bin_probs_row, dtype=np.float64)
+    nb = row.shape[0]
+    low, span, periodic = ANGLE_RANGES[name]
+    v = np.asarray(values_deg, dtype=np.float64)
+    rel = (v - low) % span if periodic else np.clip(v - low, 0.0, span)
+    pos = rel / (span / nb) - 0.5
+    b0 = np.floor(pos).astype(np.int64)
+    t = pos - b0
+    if periodic:
+        lo, hi = b0 % nb, (b0 + 1) % nb
+    else:
+        lo, hi = np.clip(b0, 0, nb - 1), np.clip(b0 + 1, 0, nb - 1)
+    return np.log(np.maximum((1.0 - t) * row[lo] + t * row[hi], 1e-6))
+
+
+@dataclass
+class SearchResult:
+    candidates: list  # [(Viewpoint, total, score)] best first, in distinct basins, angles refined below the grid
+    best_cell: Viewpoint  # the best grid cell itself
+    best_score: float  # its template score (cosine)
+    runner_up: Viewpoint | None  # the best cell in another basin
+    runner_up_score: float | None
+    margin: float | None  # best total - runner-up total (score + weight x log belief)
+    templates: int
+    inplane_steps: int
+
+    def as_dict(self) -> dict:
+        return {"templates": self.templates, "inplane_steps": self.inplane_steps,
+                "best": {"viewpoint": self.best_cell.as_dict(), "score": round(self.best_score, 4)},
+                "runner_up": None if self.runner_up is None else
+                {"viewpoint": self.runner_up.as_dict(), "score": round(float(self.runner_up_score), 4)},
+                "margin": None if self.margin is None else round(float(self.margin), 4)}
+
+
+def search_bank(bank: TemplateBank, query_features: np.ndarray, inplane_deg: np.ndarray, bin_probs=None,
+                belief_weight: float = 0.0, n_candidates: int = 3, min_sep_deg: float = 25.0) -> SearchResult:
+    """The global search of one query. ``query_features`` [K, D]: unit features of the query turned by
+    ``-inplane_deg[k]`` (:func:`rotate_crops`); ``bin_probs``: the network's per-angle bin probabilities of
+    this query (azimuth, elevation, in-plane rows), or None for the scores alone."""
+    A, E = len(bank.azimuths_deg), len(bank.elevations_deg)
+    K = len(inplane_deg)
+    scores = (np.asarray(query_features, np.float32) @ bank.features.astype(np.float32).T).reshape(K, E, A)
+    total = scores.astype(np.float64)
+    if bin_probs is not None and belief_weight > 0:
+        la = _belief_terms(bin_probs[0], "azimuth", bank.azimuths_deg)
+        le = _belief_terms(bin_probs[1], "elevation", bank.elevations_deg)
+        li = _belief_terms(bin_probs[2], "inplane", inplane_deg)
+        total = total + belief_weight * (li[:, None, None] + le[None, :, None] + la[None, None, :])
+    order = np.argsort(total, axis=None)[::-1]
+    picked, rots = [], []
+    for flat in order[: 4000]:
+        k, e, a = np.unravel_index(flat, total.shape)
+        vp = Viewpoint(float(bank.azimuths_deg[a]), float(bank.elevations_deg[e]), float(inplane_deg[k]))
+        R = viewpoint_to_rotation(vp)
+        if all(geodesic_error_deg(R, Q) > min_sep_deg for Q in rots):
+            picked.append((int(k), int(e), int(a)))
+            rots.append(R)
+            if len(picked) >= max(2, n_candidates):
+                break
+    cands = [(_subgrid(total, bank, inplane_deg, *c), float(total[c]), float(scores[c])) for c in picked]
+    (k, e, a), second = picked[0], picked[1] if len(picked) > 1 else None
+    cell = Viewpoint(float(bank.azimuths_deg[a]), float(bank.elevations_deg[e]), float(inplane_deg[k]))
+    ru = None if second is None else Viewpoint(float(bank.azimuths_deg[second[2]]),
+                                               float(bank.elevations_deg[second[1]]), float(inplane_deg[second[0]]))
+    return SearchResult(cands[:n_candidates], cell, float(scores[k, e, a]), ru,
+                        None if second is None else float(scores[second]),
+                        None if second is None else float(total[k, e, a] - total[second]), bank.n_templates, K)
+
+
+def _subgrid(total: np.ndarray, bank: TemplateBank, inplane_deg, k: int, e: int, a: int) -> Viewpoint:
+    """The cell's angles moved by a parabola through its neighbours' totals along each axis (at most half a
+    step; circular in azimuth and in-plane, not past the first or last elevation)."""
+    K, E, A = total.shape
+
+    def vertex(lo, mid, hi) -> float:
+        den = lo - 2.0 * mid + hi
+        return 0.0 if den >= -1e-12 else float(np.clip(0.5 * (lo - hi) / den, -0.5, 0.5))
+
+    az_step = 360.0 / A
+    in_step = float(inplane_deg[1] - inplane_deg[0]) if K > 1 else 0.0
+    da = vertex(total[k, e, (a - 1) % A], total[k, e, a], total[k, e, (a + 1) % A]) * az_step
+    di = vertex(total[(k - 1) % K, e, a], total[k, e, a], total[(k + 1) % K, e, a]) * in_step if K > 2 else 0.0
+    de = 0.0
+    if 0 < e < E - 1:
+        el = bank.elevations_deg
+        de = vertex(total[k, e - 1, a], total[k, e, a], total[k, e + 1, a]) * float(el[e + 1] - el[e])
+    return Viewpoint(float(wrap_deg(bank.azimuths_deg[a] + da)), float(bank.elevations_deg[e] + de),
+                     float(wrap_deg(inplane_deg[k] + di, -180.0)))
+
