@@ -144,7 +144,7 @@ class Predictor:
             x = self._tta_views(mesh, self.transforms)
         elif cfg.encoder == "mv":
             vps = [Viewpoint(a, e, 0.0) for a, e in zip(cfg.view_azimuths_deg, cfg.view_elevations_deg)]
-            views = self.renderer.render_view_list(mesh, vps, cfg.view_size_px, style="grey", tight=True)
+            views = self.renderer.render_view_list(mesh.simplified(), vps, cfg.view_size_px, style="grey", tight=True)
             x = torch.from_numpy(views).permute(0, 3, 1, 2).float().div_(255.0).contiguous().unsqueeze(0)
         elif cfg.encoder == "pc":
             x = torch.from_numpy(mesh.sample_points(cfg.n_points, seed=0).T.copy()).unsqueeze(0)
@@ -198,25 +198,15 @@ class Predictor:
         return emb
 
     def templates_for(self, emb: ShapeEmbedding, mesh):
-        """The embedding's template bank (:mod:`pfs_cli.predict.templates`) when this predictor refines with
-        one: the one it holds if it fits this refinement (its scorer, the comparator's sha256 and the grid),
-        else made now from ``mesh`` and kept on it. None when refinement is off or does not search a bank."""
+        """The embedding's template bank when this predictor refines with one: the one it holds if it fits
+        this refinement (:func:`pfs_cli.predict.templates.bank_fits`), else made now from ``mesh`` and kept on
+        it. None when refinement is off or climbs instead (refine setting ``search: climb``)."""
         if not self.refine or self.refine_config.search != "bank" or mesh is None:
             return None
-        from .templates import bank_grid
+        from .templates import bank_fits
 
-        b, cfg = emb.templates, self.refine_config
-        if b is not None:
-            az, el = bank_grid(cfg.bank_azimuth_step_deg, cfg.bank_elevations_deg)
-            fits = (b.meta.get("scorer") == self.refiner.scorer_name
-                    and b.meta.get("comparator_sha256") == self.refiner.comparator_sha256
-                    and float(b.meta.get("distance_radii", -1)) == float(cfg.distance_radii)
-                    and int(b.meta.get("render_px", -1)) == int(cfg.render_px)
-                    and np.array_equal(np.round(b.azimuths_deg, 6), np.round(az, 6))
-                    and np.array_equal(np.round(b.elevations_deg, 6), np.round(el, 6)))
-            if fits:
-                return b
-        emb.templates = self.refiner.build_bank(mesh)
+        if emb.templates is None or not bank_fits(emb.templates, self.refiner):
+            emb.templates = self.refiner.build_bank(mesh)
         return emb.templates
 
     def _tta_views(self, mesh, transforms):
@@ -228,7 +218,7 @@ class Predictor:
         elevations = sorted(set(cfg.view_elevations_deg))
         azimuths = [k * step for k in range(int(360 / step))]
         vps = [Viewpoint(a, e, 0.0) for e in elevations for a in azimuths]
-        grid = self.renderer.render_view_list(mesh, vps, cfg.view_size_px, style="grey", tight=True)
+        grid = self.renderer.render_view_list(mesh.simplified(), vps, cfg.view_size_px, style="grey", tight=True)
         grid = grid.reshape(len(elevations), len(azimuths), *grid.shape[1:])
         return self._views_from_grid(grid, step, elevations, transforms)
 
@@ -432,13 +422,10 @@ class Predictor:
             r = self.refiner.refine_with_bank(mesh, crop, bank, dec, j, distance)
         else:
             r = self.refiner.refine_decoded(mesh, crop, dec, j, distance)
-        out = {"network_viewpoint": dec.viewpoint(j).as_dict(), "start": r.start,
-               "score": round(r.score, 4), "network_score": round(r.start_score, 4),
-               "log_prior": round(r.log_prior, 4), "scorer": r.scorer,
+        out = {"network_viewpoint": dec.viewpoint(j).as_dict(), "start": r.start, "score": round(r.score, 4),
+               "network_score": round(r.start_score, 4), "log_prior": round(r.log_prior, 4), "scorer": r.scorer,
                "renders": r.renders, "seconds": round(time.perf_counter() - t0, 3)}
-        if r.search is not None:
-            out["search"] = r.search
-        return r.viewpoint, out
+        return r.viewpoint, out if r.search is None else {**out, "search": r.search}
 
     def _place(self, vp, rec, bbox, intr, emb, R_orig2canon) -> PoseEstimate:
         R_allo = viewpoint_to_rotation(vp)
@@ -450,7 +437,7 @@ class Predictor:
         _, center, scale = emb.mesh_frame
         mesh = self.mesh_for(emb)
         if mesh is not None:
-            R_n, t_n = place_in_box(mesh, R_allo, bbox, intr, self.renderer)
+            R_n, t_n = place_in_box(mesh.simplified(), R_allo, bbox, intr, self.renderer)
             note = "estimated: the mesh in the predicted rotation, moved along the box ray until its projection fills the box"
         else:
             ray = ray_direction(bbox_center(bbox), intr.K)

@@ -205,6 +205,7 @@ class Refiner:
         from ..images import resize_and_pad
 
         rs = self.cfg.render_px
+        mesh = mesh.simplified()  # at most RENDER_MAX_FACES faces: the render's cost does not grow with the mesh
         out = []
         for R in rotations:
             res = self.renderer.render_grey(mesh, R, distance, rs)

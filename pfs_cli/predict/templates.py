@@ -48,6 +48,19 @@ def build_bank(refiner, mesh, azimuth_step_deg: float, elevations_deg, batch: in
     return TemplateBank(azimuths, elevations, features, meta)
 
 
+def bank_fits(bank: TemplateBank, refiner) -> bool:
+    """Whether a bank (an embedding file's) was made as ``refiner`` would make it: its scorer, the comparator's
+    sha256, the camera distance, the render size and the grid of the refiner's config."""
+    cfg = refiner.cfg
+    az, el = bank_grid(cfg.bank_azimuth_step_deg, cfg.bank_elevations_deg)
+    m = bank.meta
+    return (m.get("scorer") == refiner.scorer_name and m.get("comparator_sha256") == refiner.comparator_sha256
+            and float(m.get("distance_radii", -1)) == float(cfg.distance_radii)
+            and int(m.get("render_px", -1)) == int(cfg.render_px)
+            and bank.azimuths_deg.shape == az.shape and np.allclose(bank.azimuths_deg, az, atol=1e-6)
+            and bank.elevations_deg.shape == el.shape and np.allclose(bank.elevations_deg, el, atol=1e-6))
+
+
 def rotate_crops(crop, angles_deg):
     """A crop [3, S, S] turned about its centre by each angle: [K, 3, S, S]. The turn by ``a`` is what the
     camera sees when it turns by in-plane ``-a`` (pfs-v1: ``viewpoint_to_rotation``), so turning a query by
