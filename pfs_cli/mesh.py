@@ -95,7 +95,7 @@ class Mesh:
         return p @ self.R_orig2canon  # R^T applied to row vectors
 
     def pose_to_orig(self, R_norm2cam: np.ndarray, t_norm2cam_orig_units: np.ndarray | None = None):
-        """A pose of the ``norm`` mesh -> ``(R_obj2cam, t_obj2cam)`` of the file's mesh.
+        """A pose of the ``norm`` mesh -> ``(R_orig2cam, t_orig2cam)`` of the file's mesh.
 
         ``t_norm2cam_orig_units``: where the norm origin (the bbox centre) sits in the camera,
         in the file's units. Returns t None when it is None.
@@ -106,15 +106,15 @@ class Mesh:
         t = np.asarray(t_norm2cam_orig_units, dtype=np.float64) - np.asarray(R_norm2cam) @ self.center_canon
         return R, t
 
-    def pose_to_norm_file_units(self, R_obj2cam: np.ndarray, t_obj2cam: np.ndarray | None = None):
+    def pose_to_norm_file_units(self, R_orig2cam: np.ndarray, t_orig2cam: np.ndarray | None = None):
         """Inverse of :meth:`pose_to_orig`: a pose of the file's mesh -> ``(R_norm2cam, t_norm2cam)``
         with t still in the file's units (multiply by :attr:`scale` for norm units; None if not given).
 
         ``t_norm2cam`` is where the norm origin (the bbox centre) sits in the camera."""
-        R_norm = np.asarray(R_obj2cam, dtype=np.float64) @ self.R_orig2canon.T
-        if t_obj2cam is None:
+        R_norm = np.asarray(R_orig2cam, dtype=np.float64) @ self.R_orig2canon.T
+        if t_orig2cam is None:
             return R_norm, None
-        return R_norm, np.asarray(t_obj2cam, dtype=np.float64) + R_norm @ self.center_canon
+        return R_norm, np.asarray(t_orig2cam, dtype=np.float64) + R_norm @ self.center_canon
 
     pose_from_orig = pose_to_norm_file_units  # deprecated name (it hid the frames): use pose_to_norm_file_units
 

@@ -28,10 +28,11 @@ def predict(emb, *extra):
 
 @pytest.fixture(scope="module")
 def good(tmp_path_factory):
-    """A real embedding of the sample horse (the shipped weights, --no-tta)."""
+    """A real embedding of the sample horse (the shipped weights, --no-tta; no template bank: its checks are
+    tests/test_templates.py's)."""
     out = tmp_path_factory.mktemp("emb") / "horse.npz"
     res = subprocess.run([sys.executable, "-m", "pfs_cli", "embed-shape", str(SAMPLES / "horse.obj"), "--out", str(out),
-                          "--no-tta", "--json"], capture_output=True, text=True, timeout=600)
+                          "--no-tta", "--no-refine", "--json"], capture_output=True, text=True, timeout=600)
     assert res.returncode == 0, res.stderr
     return out
 

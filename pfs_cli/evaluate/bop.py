@@ -36,8 +36,8 @@ DEFAULT_T_SOURCE = (
 def _estimate_fields(est) -> tuple[np.ndarray, np.ndarray | None, dict]:
     """A PoseEstimate asked with intrinsics -> its egocentric ``R_orig2cam``, ``t_orig2cam`` (mm or None) and the
     fields recorded."""
-    R_orig2cam = np.asarray(est.R_obj2cam, dtype=np.float64).reshape(3, 3)
-    t_orig2cam = None if est.t_obj2cam is None else np.asarray(est.t_obj2cam, dtype=np.float64).reshape(3)
+    R_orig2cam = np.asarray(est.R_orig2cam, dtype=np.float64).reshape(3, 3)
+    t_orig2cam = None if est.t_orig2cam is None else np.asarray(est.t_orig2cam, dtype=np.float64).reshape(3)
     extra = {
         "frame": est.frame,
         "viewpoint": est.viewpoint.as_dict(),

@@ -3,7 +3,7 @@
 :class:`Predictor` loads weights once, embeds a mesh once (:meth:`Predictor.embed_mesh`)
 and predicts batches of crops (:meth:`Predictor.predict`). The network's viewpoint is
 allocentric (seen along the ray through the box centre); with intrinsics it is turned
-into the egocentric ``R_obj2cam`` and a translation is fitted to the box
+into the egocentric ``R_orig2cam`` (the record's ``R_obj2cam``) and a translation is fitted to the box
 (:func:`pfs_cli.camera.place_in_box`). Poses are reported in the mesh FILE's frame
 and units (see :mod:`pfs_cli.mesh`). Records: :func:`pfs_cli.predict.record.pose_record`, docs/OUTPUT.md.
 For evaluations (:mod:`pfs_cli.evaluate.runner`): :meth:`Predictor.embed_inputs` embeds given views
@@ -35,8 +35,10 @@ class PoseEstimate:
     viewpoint: Viewpoint  # allocentric, of the up-aligned mesh (pfs-v1)
     confidence: dict  # per angle: softmax probability of the chosen bin
     alternatives: list  # top-k [{"viewpoint": {...}, "score": p}], best first
-    R_obj2cam: np.ndarray  # 3x3; egocentric when intrinsics were given, else allocentric
-    t_obj2cam: np.ndarray | None  # (3,) file units, or None
+    # the mesh FILE's frame to the camera (the record's R_obj2cam / t_obj2cam): egocentric when intrinsics were
+    # given; else allocentric, to the virtual camera looking along the ray through the box centre (``frame``)
+    R_orig2cam: np.ndarray  # 3x3
+    t_orig2cam: np.ndarray | None  # (3,) file units, or None
     frame: str  # "egocentric" | "allocentric"
     t_note: str  # how t was obtained, or why it is missing
     bbox: tuple  # (x, y, w, h) used for the crop

@@ -153,14 +153,14 @@ _GRID_MOVES = [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0
 _AXIS_MOVES = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
 
 
-def move(R_obj2cam: np.ndarray, steps: tuple[int, int, int], step_deg: float) -> np.ndarray:
-    """``R_obj2cam`` turned by ``steps * step_deg`` about the camera's x, y and z axes (in that order;
+def move(R_norm2cam: np.ndarray, steps: tuple[int, int, int], step_deg: float) -> np.ndarray:
+    """``R_norm2cam`` turned by ``steps * step_deg`` about the camera's x, y and z axes (in that order;
     the y turn is left-handed: :data:`_CAMERA_AXIS_TURNS`)."""
     D = np.eye(3)
     for axis, n in enumerate(steps):
         if n:
             D = _CAMERA_AXIS_TURNS[axis](n * step_deg) @ D
-    return D @ R_obj2cam
+    return D @ R_norm2cam
 
 
 def flipped(vp: Viewpoint) -> Viewpoint:
