@@ -22,6 +22,7 @@ from .options import (
     num,
     pct,
     stderr_console,
+    symmetry_option,
 )
 
 
@@ -43,6 +44,10 @@ def eval_bop_cmd(
     tta: TtaOpt = True,
     tta_passes: TtaPassesOpt = 8,
     refine: RefineOpt = True,
+    symmetry: Annotated[str, typer.Option("--symmetry", help="Symmetric objects: auto (the dataset's models_info.json "
+                                          "symmetries where given, else the ones detected in the mesh), none (plain "
+                                          "error, ADD), or a models_info-like JSON FILE {obj_id: {symmetries_continuous, "
+                                          "symmetries_discrete}}.")] = "auto",
     as_json: JsonOpt = False,
 ):
     """Accuracy on a BOP-format dataset (real photos, ground-truth poses): Acc_pi/6, MedErr, ADD(-S)-0.1d."""
@@ -59,6 +64,7 @@ def eval_bop_cmd(
             raise PfsError(f"--objects {objects!r}: expected comma-separated integers") from None
     if not 0.0 <= min_visib <= 1.0:
         raise PfsError(f"--min-visib {min_visib}: must be in [0, 1]")
+    sym_mode = symmetry_option(symmetry, per_object=True)  # a bad FILE: one line, before the weights load
     if out is not None:
         from ..io import check_output_dir
 
@@ -78,7 +84,8 @@ def eval_bop_cmd(
             bar.update(tasks[stage], completed=done, total=total)
 
         summary = run_bop_eval(dataset, predictor, split=split, objects=obj_ids, min_visib=min_visib, box=box,
-                               out_dir=out, random_shape=random_shape, extra_predictors=extra, progress=progress)
+                               out_dir=out, random_shape=random_shape, extra_predictors=extra, progress=progress,
+                               symmetry=symmetry if isinstance(sym_mode, dict) else sym_mode)
     if as_json:
         print(json.dumps(summary))
     else:

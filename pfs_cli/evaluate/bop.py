@@ -57,7 +57,7 @@ def _gt_viewpoint(mesh, inst: BopInstance) -> dict:
     return rotation_to_viewpoint(egocentric_to_allocentric(R_norm2cam, ray)).as_dict()
 
 
-def _summaries(records: list[dict], objects: dict[int, BopObject], eval_ids: list[int]) -> dict:
+def _summaries(records: list[dict], objects: dict[int, BopObject], eval_ids: list[int], detected: dict) -> dict:
     rot = [r["errors"]["rot_deg"] for r in records]
     add = [r["errors"]["add"] if r["errors"]["add"] is not None else math.nan for r in records]
     diam = [objects[r["obj_id"]].diameter for r in records]
@@ -72,11 +72,56 @@ def _summaries(records: list[dict], objects: dict[int, BopObject], eval_ids: lis
         )
         s["symmetric"] = objects[o].symmetric
         s["add_metric"] = "ADD-S" if objects[o].symmetric else "ADD"
+        s["symmetry_source"] = objects[o].symmetry_source
+        s["symmetry_kind"] = "none" if objects[o].symmetry is None else objects[o].symmetry.kind
+        s["detected_kind"] = detected.get(o)
         s["diameter_mm"] = objects[o].diameter
         per[str(o)] = s
     out["per_object"] = per
     out["mean_over_objects"] = ev.mean_over_groups(per)
     return out
+
+
+def resolve_symmetries(objects: dict[int, BopObject], meshes: dict, mode) -> tuple[dict[int, BopObject], dict]:
+    """The objects with the symmetry the metrics (and the predictions) use, by ``--symmetry`` mode, and the
+    kind detected in each mesh of ``meshes`` ({obj_id: Mesh}). ``auto``: the dataset's symmetries where
+    models_info.json has them, else the detected ones; ``none``: none (plain rotation error, ADD); a
+    ``{obj_id: Symmetries}`` (a FILE): those, objects absent from it none."""
+    from dataclasses import replace
+
+    from ..symmetry import detect_symmetries
+    from .bop_format import symmetry_pairs
+
+    out, detected = dict(objects), {}
+    for o, mesh in meshes.items():
+        ob, det = objects[o], detect_symmetries(mesh)
+        detected[o] = det.kind
+        if mode == "none":
+            sym, src = None, "none"
+        elif mode == "auto":
+            sym, src = (ob.symmetry, "dataset") if ob.symmetry is not None else (det, "detected")
+        else:
+            sym, src = mode.get(o), "file"
+        if sym is None or not sym.is_symmetric:
+            sym, src = None, "none"
+        out[o] = replace(ob, symmetries=symmetry_pairs(sym), symmetry=sym, symmetry_source=src)
+    return out, detected
+
+
+def _set_embedding_symmetry(methods: list[Method], objects: dict[int, BopObject]) -> None:
+    """Each embedding carries its object's symmetry (source, kind, BOP lists): the predictions report one
+    canonical member and search the quotient (pfs_cli.predict.symmetric)."""
+    from ..symmetry import symmetry_meta
+
+    for m in methods:
+        for o, emb in m.embeddings.items():
+            ob, meta = objects[o], getattr(emb, "meta", None)
+            if not isinstance(meta, dict):  # a stand-in predictor's embedding (tests' oracles)
+                continue
+            if ob.symmetry is None:
+                meta.pop("symmetry", None)
+            else:
+                meta["symmetry"] = symmetry_meta(ob.symmetry, ob.symmetry_source)
 
 
 def _embed_all(methods: list[Method], meshes: dict, wanted: dict, progress) -> None:
@@ -170,6 +215,7 @@ def run_bop_eval(
     images_per_batch: int = 64,
     seed: int = 0,
     contact_sheet_n: int = 6,
+    symmetry="auto",
 ) -> dict:
     """Evaluate ``predictor`` (a :class:`pfs_cli.evaluate.runner.EvalPredictor`, such as
     :class:`pfs_cli.predict.Predictor`) on a BOP split; returns the summary.
@@ -181,6 +227,10 @@ def run_bop_eval(
     * ``extra_predictors``: ``{name: predictor}`` evaluated on the same instances (e.g. a shape-less model).
     * ``out_dir``: write report.json, report.md, plots and a contact sheet there (:mod:`pfs_cli.evaluate.report`).
     * ``progress(stage, done, total)`` is called as work advances (stages: embed, predict, report).
+    * ``symmetry``: ``"auto"`` (the dataset's symmetries where models_info.json gives them, else the ones
+      detected in the mesh), ``"none"``, a path to a models_info-like JSON ``{obj_id: {symmetries_continuous,
+      symmetries_discrete}}``, or ``{obj_id: Symmetries}``: the symmetry-aware rotation error and ADD-S use
+      it, and the predictions (:func:`resolve_symmetries`); the summary says per object ``symmetry_source``.
 
     The summary's keys are documented in docs/EVAL.md (schema ``pfs-bop-eval-v1``); ``nan`` becomes None.
     """
@@ -189,6 +239,12 @@ def run_bop_eval(
 
     t_start = time.perf_counter()
     timing: dict = {}
+    if isinstance(symmetry, (str, os.PathLike)) and str(symmetry) not in ("auto", "none"):
+        from ..predict.symmetric import read_symmetry_file
+
+        sym_mode, sym_label = read_symmetry_file(symmetry, per_object=True), f"file:{symmetry}"
+    else:
+        sym_mode, sym_label = symmetry, symmetry if isinstance(symmetry, str) else "given"
     ds = load_bop_dataset(dataset_dir, split=split, objects=objects, min_visib=min_visib, box=box)
     insts = ds.instances
     timing["read_dataset_s"] = time.perf_counter() - t_start
@@ -218,7 +274,11 @@ def run_bop_eval(
     points = {o: load_model_points(ds.objects[o]) for o in ds.eval_obj_ids}
     timing["load_meshes_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
+    ds.objects, detected = resolve_symmetries(ds.objects, meshes, sym_mode)
+    timing["symmetry_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     _embed_all(methods, meshes, wanted, progress)
+    _set_embedding_symmetry(methods, ds.objects)
     timing["embed_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
@@ -237,7 +297,7 @@ def run_bop_eval(
 
     t0 = time.perf_counter()
     records = {m.name: [res.records[m.name][k] for k in range(len(insts))] for m in methods}
-    method_summaries = {m.name: _summaries(records[m.name], ds.objects, ds.eval_obj_ids) for m in methods}
+    method_summaries = {m.name: _summaries(records[m.name], ds.objects, ds.eval_obj_ids, detected) for m in methods}
     timing["metrics_s"] = metrics_s + res.score_seconds + time.perf_counter() - t0
 
     t_sources = sorted({r["pred"]["t_source"] for r in records[method_name] if r["pred"]["t_source"]})
@@ -254,6 +314,7 @@ def run_bop_eval(
         "crop_context": predictor.config.crop_context,
         "filter": {"objects": ds.eval_obj_ids, "min_visib": ds.min_visib},
         "box_source": ds.box_source,
+        "symmetry": sym_label,
         "frame": "egocentric R_obj2cam of the model file's frame (OpenCV camera); t in model units (mm)",
         "translation_source": ", ".join(t_sources) if t_sources else DEFAULT_T_SOURCE,
         "counts": ds.stats,

@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PfsError
-from ..pose import axis_angle_to_rotation, project_to_so3
+from ..pose import project_to_so3
+from ..symmetry import Symmetries
 from .metrics import symmetry_from_4x4
 
 BOX_SOURCES = ("gt_visib", "gt_obj")  # or a path to a JSON file of boxes
@@ -56,10 +57,15 @@ class BopObject:
     obj_id: int
     model_path: Path
     diameter: float
-    symmetries: tuple  # of metrics.Symmetry (R_sym, t_sym); discrete ones + sampled continuous ones
+    symmetries: tuple  # of metrics.Symmetry (R_sym, t_sym): the group's members but the identity (symmetry_pairs)
     eval_model_path: Path | None = None  # models_eval/obj_XXXXXX.ply when present (points of ADD)
     n_discrete_symmetries: int = 0
     n_continuous_symmetries: int = 0
+    # the symmetry the metrics use (pfs_cli.symmetry.Symmetries, None: none) and where it came from: "dataset"
+    # (models_info.json), "detected" (found in the mesh), "file" (--symmetry FILE) or "none"; pfs_cli.evaluate.bop
+    # sets it per object by its --symmetry mode
+    symmetry: object | None = None
+    symmetry_source: str = "none"
 
     @property
     def symmetric(self) -> bool:
@@ -165,43 +171,46 @@ def read_models_info(root: str | os.PathLike) -> dict[int, BopObject]:
         diameter = float(_numbers(v["diameter"], 1, path, where, "diameter")[0])
         if diameter <= 0:
             raise BopError(f"{path}: {where}: diameter must be > 0, got {diameter:g}")
-        syms = []
         disc = v.get("symmetries_discrete", []) or []
         if not isinstance(disc, list):
             raise BopError(f"{path}: {where}: symmetries_discrete must be a list of 16-number matrices")
         for j, T in enumerate(disc):
             a = _numbers(T, 16, path, where, f"symmetries_discrete[{j}] (4x4 row-major)")
-            R_s, t_s = symmetry_from_4x4(a)
+            R_s, _ = symmetry_from_4x4(a)
             if np.abs(R_s @ R_s.T - np.eye(3)).max() > ROTATION_TOLERANCE:
                 raise BopError(f"{path}: {where}: symmetries_discrete[{j}] is not a rotation")
-            syms.append((project_to_so3(R_s), t_s))
         cont = v.get("symmetries_continuous", []) or []
-        n_steps = int(round(360.0 / CONTINUOUS_SYMMETRY_STEP_DEG))
         for j, c in enumerate(cont):
             if not isinstance(c, dict) or "axis" not in c:
                 raise BopError(f"{path}: {where}: symmetries_continuous[{j}] must be {{axis, offset}}")
             axis = _numbers(c["axis"], 3, path, where, f"symmetries_continuous[{j}].axis")
-            offset = _numbers(c.get("offset", [0, 0, 0]), 3, path, where, f"symmetries_continuous[{j}].offset")
+            _numbers(c.get("offset", [0, 0, 0]), 3, path, where, f"symmetries_continuous[{j}].offset")
             if np.linalg.norm(axis) < 1e-9:
                 raise BopError(f"{path}: {where}: symmetries_continuous[{j}].axis is zero")
-            base = list(syms) or []
-            for s in range(1, n_steps):
-                R_c = axis_angle_to_rotation(axis, 360.0 * s / n_steps)
-                t_c = offset - R_c @ offset  # rotation about the axis through `offset`
-                syms.append((R_c, t_c))
-                syms += [(R_c @ R_d, R_c @ t_d + t_c) for R_d, t_d in base]
+        sym = Symmetries.from_dict({"symmetries_continuous": cont, "symmetries_discrete": disc})
         model = root / "models" / f"obj_{oid:06d}.ply"
         ev_model = root / "models_eval" / f"obj_{oid:06d}.ply"
         out[oid] = BopObject(
             oid,
             model,
             diameter,
-            tuple(syms),
+            symmetry_pairs(sym),
             ev_model if ev_model.is_file() else None,
             len(disc),
             len(cont),
+            sym if sym.is_symmetric else None,
+            "dataset" if sym.is_symmetric else "none",
         )
     return out
+
+
+def symmetry_pairs(sym, step_deg: float = CONTINUOUS_SYMMETRY_STEP_DEG) -> tuple:
+    """The members of a :class:`pfs_cli.symmetry.Symmetries` group other than the identity as metrics'
+    ``(R_sym, t_sym)`` pairs, a continuous axis sampled every ``step_deg`` (``Symmetries.transforms``, BOP's
+    discretisation), each rotation projected to SO(3); ``()`` for None."""
+    if sym is None or not sym.is_symmetric:
+        return ()
+    return tuple((project_to_so3(T[:3, :3]), T[:3, 3].copy()) for T in sym.transforms(step_deg)[1:])
 
 
 def _rgb_path(scene_dir: Path, im_id: int) -> Path:

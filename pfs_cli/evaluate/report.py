@@ -100,6 +100,10 @@ def markdown_report(summary: dict) -> str:
         f"- Translation (for ADD): {summary['translation_source']}",
         "- `*` symmetric object: ADD-S and the symmetry-aware rotation error. "
         "`mean`: mean over objects (the paper's column); `all`: over all instances.",
+        f"- Symmetries (--symmetry {summary.get('symmetry', 'auto')}): "
+        + ", ".join(f"obj {o} {summary['per_object'][o].get('symmetry_kind', '?')} "
+                    f"({summary['per_object'][o].get('symmetry_source', '?')}; detected "
+                    f"{summary['per_object'][o].get('detected_kind')})" for o in obj_ids),
     ]
     if t:
         ps = t.get("predict_s", {})
