@@ -17,7 +17,9 @@ encoder, the view layout, the point count; the TTA transforms, row 0 the plain s
 shape against the TTA rows and the views, its values (finite, within a plausible magnitude:
 :data:`FEATURE_ABS_MAX`, :data:`FEATURE_RMS_MIN`) and its sha256. Files written before the hash was
 recorded lack ``feature_sha256``: they still load (everything else is checked); a hash that is there and
-does not match the feature is refused ("edited or corrupt"). The meta is not hashed: its fields are
+does not match the feature is refused ("edited or corrupt"). The optional ``symmetry`` object
+(issue 30: ``{source, kind, symmetries_continuous, symmetries_discrete}``, the mesh file's frame, BOP
+style; :func:`pfs_cli.symmetry.check_symmetry_meta`) is checked when present; files without it load. The meta is not hashed: its fields are
 checked one by one instead. What only the weights know (the feature's length) is checked by
 :meth:`pfs_cli.predict.Predictor.check_embedding`.
 """
@@ -68,6 +70,9 @@ class TemplateBank:
     # BANK_FORMAT, the scorer ("comparator" or "match features"), the comparator's sha256 (or None),
     # distance_radii and render_px of the renders, features_sha256
     meta: dict
+    # the shape's symmetry classes (pfs_cli.predict.symmetric.Quotient), set by the predictor before a search so
+    # that its candidates are distinct classes; not saved (the embedding's meta "symmetry" is)
+    quotient: object | None = field(default=None, repr=False, compare=False)
 
     @property
     def n_templates(self) -> int:
@@ -287,6 +292,12 @@ def _check_meta(meta: dict) -> None:
         pairs = [(float(s), f) for s, f in tta]
         if any(t not in TTA_TRANSFORMS for t in pairs) or len(set(pairs)) != len(pairs) or pairs[0] != (0.0, False):
             raise _Invalid(f"its tta {str(tta)[:80]} is not distinct pfs test-time transforms with [0, false] first")
+    if "symmetry" in meta:  # optional (files written before issue 30 have none)
+        from .symmetry import check_symmetry_meta
+
+        problem = check_symmetry_meta(meta["symmetry"])
+        if problem:
+            raise _Invalid(f"its symmetry {problem}")
     if FEATURE_SHA256_KEY in meta:
         s = meta[FEATURE_SHA256_KEY]
         if not isinstance(s, str) or not _HEX64.fullmatch(s):

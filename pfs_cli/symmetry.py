@@ -152,6 +152,40 @@ class Symmetries:
         return f"discrete{len(self.discrete) + 1}" if self.discrete else "none"
 
 
+# --- the "symmetry" object of an embedding's meta / a pose record ------------------------------
+
+SOURCES = ("detected", "file", "dataset")  # where a shape's symmetry came from
+
+
+def symmetry_meta(sym, source: str) -> dict:
+    """The embedding's / record's ``symmetry`` object of a :class:`pfs_cli.symmetry.Symmetries`."""
+    return {"source": source, "kind": sym.kind, **sym.to_dict()}
+
+
+def check_symmetry_meta(d) -> str | None:
+    """The problem of a ``symmetry`` object (an embedding's meta), or None when it is valid."""
+    if not isinstance(d, dict):
+        return f"is {type(d).__name__}, not an object"
+    for key in ("source", "kind", "symmetries_continuous", "symmetries_discrete"):
+        if key not in d:
+            return f"lacks {key}"
+    if d["source"] not in SOURCES:
+        return f"source {str(d['source'])[:20]!r} is not one of {', '.join(SOURCES)}"
+    if not isinstance(d["kind"], str):
+        return "kind is not a string"
+    if not isinstance(d["symmetries_continuous"], list) or not isinstance(d["symmetries_discrete"], list):
+        return "symmetries_continuous / symmetries_discrete are not lists"
+    try:
+        sym = Symmetries.from_dict(d)
+    except (ValueError, KeyError, TypeError) as e:
+        return f"is not BOP symmetries ({type(e).__name__}: {str(e)[:80]})"
+    for m in sym.discrete:
+        R = np.asarray(m, float).reshape(4, 4)[:3, :3]
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or abs(np.linalg.det(R) - 1.0) > 1e-3:
+            return "symmetries_discrete holds a matrix that is not a proper rotation"
+    return None
+
+
 # --- detection ---------------------------------------------------------------------------------
 
 

@@ -38,6 +38,12 @@ RefineOpt = Annotated[bool, typer.Option("--refine/--no-refine", help="Refine ea
                                          "about 360 grey renders, some 2-5 s per image on 2 cores: benchmarks/speed.md).")]
 
 
+SymmetryOpt = Annotated[str, typer.Option("--symmetry", help="The shape's rotational symmetry: auto (detected "
+                                           "from the mesh; an embedding's stored one), none, or a JSON FILE with "
+                                           "BOP's symmetries_continuous / symmetries_discrete. A symmetric shape's "
+                                           "record reports one canonical member (docs/OUTPUT.md).")]
+
+
 DistanceOpt = Annotated[Optional[str], typer.Option(
     "--distance", help="Query camera distances MIN,MAX in bounding-sphere radii (default 2.2,5; far, e.g. 8,20: "
     "the weak perspective of most photos).")]
@@ -151,6 +157,13 @@ def parse_distance(text: str | None) -> tuple[float, float] | None:
         return CacheConfig(distance=vals).distance  # the one rule for the range: CacheConfig's own check
     except ValueError as e:
         raise PfsError(f"--distance {text!r}: {e}; give MIN,MAX in bounding-sphere radii") from None
+
+
+def symmetry_option(text: str, per_object: bool = False):
+    """``--symmetry``: "auto", "none", or the FILE's symmetries (one line per problem, before any work)."""
+    from ..predict.symmetric import parse_mode
+
+    return parse_mode(text, per_object=per_object)
 
 
 def pct(v):

@@ -14,6 +14,7 @@ from .options import (
     Bf16Opt,
     JsonOpt,
     RefineOpt,
+    SymmetryOpt,
     TtaOpt,
     TtaPassesOpt,
     UpOpt,
@@ -21,6 +22,7 @@ from .options import (
     four_numbers,
     intrinsics_option,
     stderr_console,
+    symmetry_option,
     warn_if_untrained,
     write_json_atomic,
 )
@@ -47,6 +49,7 @@ def predict_cmd(
     tta: TtaOpt = True,
     tta_passes: TtaPassesOpt = 8,
     refine: RefineOpt = True,
+    symmetry: SymmetryOpt = "auto",
     overwrite: Annotated[bool, typer.Option("--overwrite", help="A folder run: start --out afresh instead of "
                                             "skipping the images it already holds.")] = False,
     as_json: JsonOpt = False,
@@ -93,8 +96,10 @@ def predict_cmd(
             fixed = four_numbers(bbox, "--bbox")
             box_for = lambda f: (fixed, "given")  # noqa: E731
     intr_for = intrinsics_option(intrinsics)
+    sym_mode = symmetry_option(symmetry)
     emb = load_embedding(shape) if is_embedding_path(shape) else None  # a bad file is refused before the weights load
-    estimator = PoseEstimator(weights, tta=tta, tta_passes=tta_passes, refine=refine, bf16=bf16, batch_size=batch_size)
+    estimator = PoseEstimator(weights, tta=tta, tta_passes=tta_passes, refine=refine, bf16=bf16, batch_size=batch_size,
+                              symmetry=sym_mode)
     warn_if_untrained(estimator.predictor)
     opened = estimator.open_shape(shape, up=up, embedding=emb)
     check_resumable(out, previous, opened.mesh_sha256, estimator.weights_id)

@@ -14,6 +14,7 @@ from .app import app, boundary
 from .options import (
     Bf16Opt,
     JsonOpt,
+    SymmetryOpt,
     TtaOpt,
     TtaPassesOpt,
     UpOpt,
@@ -22,6 +23,7 @@ from .options import (
     four_numbers,
     make_predictor,
     stderr_console,
+    symmetry_option,
     write_json_atomic,
 )
 
@@ -37,6 +39,7 @@ def render_views_cmd(
     style: Annotated[str, typer.Option(help="grey (untextured, as the network's views) or color (the mesh's own).")] = "grey",
     tight: Annotated[bool, typer.Option(help="Crop each view to the object's box and resize-pad, as the network sees it.")] = True,
     up: UpOpt = "y",
+    symmetry: SymmetryOpt = "auto",
     as_json: JsonOpt = False,
 ):
     """Render the views ring of a mesh (the paper's 12 views by default): PNGs plus views.json."""
@@ -49,6 +52,7 @@ def render_views_cmd(
     from ..errors import PfsError
     from ..mesh import load_mesh
     from ..pose import CONVENTION_ID
+    from ..predict.symmetric import resolve
     from ..render import VIEW_DISTANCE, Renderer, fit_fov_deg, viewpoint_pose
 
     azs, els = floats(azimuths, "--azimuths"), floats(elevations, "--elevations")
@@ -61,6 +65,7 @@ def render_views_cmd(
     from ..io import check_output_dir
 
     check_output_dir(out, "--out")  # before the work
+    sym_mode = symmetry_option(symmetry)
     t0 = time.perf_counter()
     mesh = load_mesh(mesh_path, up=up)
     out.mkdir(parents=True, exist_ok=True)
@@ -94,6 +99,7 @@ def render_views_cmd(
             "style": style,
             "size": size,
             "order": "elevation-major: all azimuths at the first elevation, then the next",
+            "symmetry": resolve(sym_mode, mesh),
             "note": "R_obj2cam/t_obj2cam map the mesh file's coordinates (its units) to the OpenCV camera of each "
             "view before the tight crop; with tight_crop the PNG is that render cropped to the object's box",
             "views": cameras,
@@ -139,6 +145,7 @@ def embed_shape_cmd(
     refine: Annotated[bool, typer.Option("--refine/--no-refine", help="Also render the refinement's template bank "
                                          "(the mesh over a viewpoint grid, kept as features) into the file, so "
                                          "predict refines without rendering it per run.")] = True,
+    symmetry: SymmetryOpt = "auto",
     as_json: JsonOpt = False,
 ):
     """Encode a mesh once (views or points, and the refinement's template bank) and save its shape embedding,
@@ -147,6 +154,7 @@ def embed_shape_cmd(
 
     from ..embedding import save_embedding
     from ..mesh import load_mesh
+    from ..predict.symmetric import apply_to_embedding
 
     if out.suffix != ".npz":
         from ..embedding import EmbeddingError
@@ -155,21 +163,25 @@ def embed_shape_cmd(
     from ..io import check_output_file
 
     check_output_file(out, "--out")  # before the work
+    sym_mode = symmetry_option(symmetry)
     predictor = make_predictor(weights, bf16, tta=tta, tta_passes=tta_passes, refine=refine)
     t0 = time.perf_counter()
     mesh = load_mesh(mesh_path, up=up)
     emb = predictor.embed_mesh(mesh)
+    apply_to_embedding(emb, sym_mode, mesh)  # the shape's symmetry, in the file's meta (issue 30)
     save_embedding(emb, out)
     dt = time.perf_counter() - t0
     info = {"embedding": str(out), "mesh": str(mesh_path), "mesh_sha256": mesh.sha256, "weights": predictor.weights_id,
             "encoder": predictor.config.encoder, "dim": 0 if emb.feature is None else int(emb.feature.shape[-1]),
             "tta_transforms": len(emb.meta.get("tta", [])) or 1,
-            "templates": 0 if emb.templates is None else emb.templates.n_templates, "seconds": round(dt, 3)}
+            "templates": 0 if emb.templates is None else emb.templates.n_templates,
+            "symmetry": (emb.meta.get("symmetry") or {}).get("kind", "none"), "seconds": round(dt, 3)}
     if as_json:
         print(json.dumps(info))
     else:
         bank = f", {info['templates']} templates" if info["templates"] else ""
-        stderr_console().print(f"[green]wrote[/] {out} ({info['encoder']}, {info['dim']} values{bank}) in {dt:.2f} s")
+        sym = f", symmetry {info['symmetry']}" if info["symmetry"] != "none" else ""
+        stderr_console().print(f"[green]wrote[/] {out} ({info['encoder']}, {info['dim']} values{bank}{sym}) in {dt:.2f} s")
 
 
 @app.command("overlay")

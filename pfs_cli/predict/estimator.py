@@ -96,11 +96,14 @@ class PoseEstimator:
     """Weights loaded once; :meth:`shape` opens a mesh or embedding; :meth:`estimate` gives records.
 
     Options as the CLI's: ``tta`` / ``tta_passes`` (test-time passes over shifted and mirrored copies
-    of the shape), ``refine`` (render-and-compare), ``bf16`` (autocast, fast only with AMX).
+    of the shape), ``refine`` (render-and-compare), ``bf16`` (autocast, fast only with AMX),
+    ``symmetry`` (``"auto"``: detect the mesh's symmetry, or use the one an embedding holds; ``"none"``;
+    a path to a JSON with BOP's two symmetry keys; or a :class:`pfs_cli.symmetry.Symmetries`):
+    a symmetric shape's records report one canonical member of the class (docs/OUTPUT.md).
     """
 
     def __init__(self, weights: str | None = None, *, tta: bool = True, tta_passes: int = 8, refine: bool = True,
-                 bf16: bool = False, batch_size: int = 32, device: str = "cpu"):
+                 bf16: bool = False, batch_size: int = 32, device: str = "cpu", symmetry="auto"):
         from ..model.decode import TTA_PASS_COUNTS
         from .predictor import Predictor
 
@@ -108,6 +111,10 @@ class PoseEstimator:
             raise PfsError(f"--tta-passes {tta_passes}: must be one of {', '.join(map(str, TTA_PASS_COUNTS))}")
         if batch_size < 1:
             raise PfsError(f"--batch-size {batch_size}: must be at least 1")
+        from ..symmetry import Symmetries
+        from .symmetric import parse_mode
+
+        self.symmetry = symmetry if isinstance(symmetry, Symmetries) else parse_mode(symmetry)
         self.predictor = Predictor(weights, device=device, bf16=bf16, batch_size=batch_size,
                                    tta=tta_passes if tta else False, refine=refine)
 
@@ -131,11 +138,17 @@ class PoseEstimator:
         return Shape(str(path), mesh.sha256, up, mesh=mesh)
 
     def embed(self, shape: Shape) -> Shape:
-        """Make the shape's embedding (renders its views once) if it has none yet."""
+        """Make the shape's embedding (renders its views once) if it has none yet; set its symmetry by
+        this estimator's ``symmetry`` mode (:func:`pfs_cli.predict.symmetric.apply_to_embedding`)."""
+        from .symmetric import apply_to_embedding
+
         if shape.embedding is None:
             t0 = time.perf_counter()
             shape.embedding = self.predictor.embed_mesh(shape.mesh)
             shape.embed_ms = (time.perf_counter() - t0) * 1000
+        emb = shape.embedding
+        need_mesh = self.symmetry == "auto" and "symmetry" not in emb.meta
+        apply_to_embedding(emb, self.symmetry, self.mesh_of(shape) if need_mesh else None)
         return shape
 
     def shape(self, mesh_or_embedding, up: str = "y") -> Shape:

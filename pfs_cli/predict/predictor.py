@@ -26,6 +26,7 @@ from ..embedding import EmbeddingError, ShapeEmbedding, embedding_meta
 from ..images import resize_and_pad
 from ..pose import Viewpoint, viewpoint_to_rotation
 from .refine import ALTERNATIVES_CONSIDERED, RefineConfig, Refiner, can_refine, distance_from_box
+from .symmetric import Quotient, record_symmetry
 
 
 @dataclass
@@ -47,6 +48,7 @@ class PoseEstimate:
     # render-and-compare refinement (pfs_cli.predict.refine), or None when it did not run: the network's own
     # viewpoint, which start won, the match scores and the renders spent
     refinement: dict | None = None
+    symmetry: dict | None = None  # the shape's symmetry (the record's; pfs_cli.predict.symmetric), None: none
 
 
 def tta_grid_step_deg(view_azimuths_deg, shifts_deg) -> int:
@@ -80,12 +82,9 @@ class Predictor:
             lw = load_weights(weights, device=device)
         import torch
 
-        def fmt(net):
-            return net.to(memory_format=torch.channels_last) if channels_last else net
-
+        fmt = lambda net: net.to(memory_format=torch.channels_last) if channels_last else net  # noqa: E731
         self.model, self.config, self.device = fmt(lw.model), lw.config, device
-        # the refinement's fine-tuned comparator, if the weights name one
-        self.comparator = None if lw.comparator is None else fmt(lw.comparator)
+        self.comparator = None if lw.comparator is None else fmt(lw.comparator)  # the refinement's, if named
         self.comparator_sha256 = lw.comparator_sha256
         prov = lw.manifest.get("provenance", {}) or {}
         self.weights_id = {**lw.id.as_dict(), "kind": str(prov.get("kind", "unknown"))}
@@ -104,8 +103,7 @@ class Predictor:
         else:  # a bad count fails here
             transforms = tta_transforms(8 if tta is True else 1 if tta is False else int(tta))
         self.tta_passes = len(transforms) if self.config.encoder == "mv" else 1
-        # the (shift_deg, flip) transforms of these passes, row 0 the plain shape
-        self.transforms = transforms[: self.tta_passes]
+        self.transforms = transforms[: self.tta_passes]  # the (shift_deg, flip) of these passes, row 0 the plain shape
         self.tta = self.tta_passes > 1
         self._renderer = None
         # Render-and-compare refinement of each viewpoint (pfs_cli.predict.refine): on by default for the models
@@ -395,32 +393,33 @@ class Predictor:
 
         with torch.inference_mode(), self._autocast():
             out = self.model.forward_tta(x, feats, transforms)
-        meshes = {}
-        for e in embeddings:
-            if id(e) not in meshes:
-                meshes[id(e)] = self.mesh_for(e) if self.refine else None
+        meshes = {id(e): self.mesh_for(e) if self.refine else None for e in embeddings}
+        quotients = {id(e): Quotient.of(e.meta.get("symmetry"), e.mesh_frame[0]) for e in embeddings}
         refining = any(m is not None for m in meshes.values())
-        # refinement also starts from the network's alternatives (the joint top-k does not depend on k)
-        dec = decode_viewpoints(out, self.config, top_k=max(top_k, ALTERNATIVES_CONSIDERED) if refining else top_k)
+        # refinement starts from the network's alternatives too (the top-k does not depend on k); merged per class
+        k = top_k * (4 if any(q is not None for q in quotients.values()) else 1)
+        dec = decode_viewpoints(out, self.config, top_k=max(k, ALTERNATIVES_CONSIDERED) if refining else k)
         results = []
         for j in range(len(dec)):
-            emb, mesh = embeddings[j], meshes[id(embeddings[j])]
+            emb, mesh, q = embeddings[j], meshes[id(embeddings[j])], quotients[id(embeddings[j])]
             rec, vp, refinement = dec.record(j), dec.viewpoint(j), None
-            rec["alternatives"] = rec["alternatives"][:top_k]
+            rec["alternatives"] = rec["alternatives"][:top_k] if q is None else q.merge_alternatives(rec["alternatives"], top_k)
             if mesh is not None:
-                vp, refinement = self._refine(mesh, emb, x[j].float().cpu(), dec, j, bboxes[j], intrinsics[j])
-            est = self._place(vp, rec, bboxes[j], intrinsics[j], emb, emb.mesh_frame[0])
-            est.refinement = refinement
+                vp, refinement = self._refine(mesh, emb, x[j].float().cpu(), dec, j, bboxes[j], intrinsics[j], q)
+            est = self._place(vp if q is None else q.canonical_viewpoint(vp), rec, bboxes[j], intrinsics[j], emb,
+                              emb.mesh_frame[0])
+            est.refinement, est.symmetry = refinement, None if q is None else record_symmetry(emb.meta["symmetry"])
             results.append(est)
         return results
 
-    def _refine(self, mesh, emb, crop, dec, j: int, bbox, intr) -> tuple[Viewpoint, dict]:
-        """Refine sample ``j`` of the decoded batch ``dec`` (its viewpoint, alternatives and bin beliefs):
-        the global search of the embedding's template bank and the polish, or the climbs (``search: climb``)."""
+    def _refine(self, mesh, emb, crop, dec, j: int, bbox, intr, quotient=None) -> tuple[Viewpoint, dict]:
+        """Refine sample ``j`` of ``dec``: the global search of the embedding's template bank (over the classes of
+        the symmetry ``quotient`` when given) and the polish, or the climbs (``search: climb``)."""
         t0 = time.perf_counter()
         distance = distance_from_box(bbox, intr, self.refiner.cfg.distance_radii)
         bank = self.templates_for(emb, mesh)
         if bank is not None:
+            bank.quotient = quotient
             r = self.refiner.refine_with_bank(mesh, crop, bank, dec, j, distance)
         else:
             r = self.refiner.refine_decoded(mesh, crop, dec, j, distance)

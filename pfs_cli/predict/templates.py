@@ -10,7 +10,9 @@ The **global search** (:func:`search_bank`) scores every template against the qu
 ring of in-plane angles (the query is rotated, the templates are not re-rendered: a turn of the image about
 the crop centre is a turn of the camera about its optical axis), in one matrix product, adds the network's
 smooth log belief of each (azimuth, elevation, in-plane) cell, and keeps the best cells that lie at least
-``candidate_min_sep_deg`` apart (distinct basins: a front/back flip is a cell of its own). Each candidate's
+``candidate_min_sep_deg`` apart (distinct basins: a front/back flip is a cell of its own; for a symmetric
+shape, whose bank carries its :class:`pfs_cli.predict.symmetric.Quotient`, apart up to the symmetry, so the
+candidates are distinct classes: a quotient search). Each candidate's
 angles are then refined below the grid step by a parabola through its neighbours' totals (no renders). The
 search reports the best cell, its score, the runner-up in another basin and the margin between them.
 
@@ -133,8 +135,21 @@ def search_bank(bank: TemplateBank, query_features: np.ndarray, inplane_deg: np.
         total = total + belief_weight * (li[:, None, None] + le[None, :, None] + la[None, None, :])
     order = np.argsort(total, axis=None)[::-1]
     picked, rots = [], []
-    for flat in order[: 4000]:
-        k, e, a = np.unravel_index(flat, total.shape)
+    quotient = bank.quotient  # a symmetric shape: basins are classes (pfs_cli.predict.symmetric.Quotient)
+    cells = [np.unravel_index(flat, total.shape) for flat in order[: 4000]]
+    if quotient is not None:  # the symmetry-aware distance of every cell to each pick, vectorised
+        R_all = np.stack([viewpoint_to_rotation(Viewpoint(float(bank.azimuths_deg[a]), float(bank.elevations_deg[e]),
+                                                          float(inplane_deg[k]))) for k, e, a in cells])
+        alive = np.ones(len(cells), dtype=bool)
+    for n, (k, e, a) in enumerate(cells):
+        if quotient is not None:
+            if not alive[n]:
+                continue
+            picked.append((int(k), int(e), int(a)))
+            alive &= quotient.distances_deg(R_all[n], R_all) > min_sep_deg
+            if len(picked) >= max(2, n_candidates):
+                break
+            continue
         vp = Viewpoint(float(bank.azimuths_deg[a]), float(bank.elevations_deg[e]), float(inplane_deg[k]))
         R = viewpoint_to_rotation(vp)
         if all(geodesic_error_deg(R, Q) > min_sep_deg for Q in rots):
