@@ -1,29 +1,32 @@
-"""Render-and-compare refinement: a mesh, a query crop and starting viewpoints -> a better viewpoint.
+"""Render-and-compare refinement: a mesh, a query crop and the network's belief -> a better viewpoint.
 
 The network classifies each angle into 15-deg bins plus an offset; many of its answers land 10-40 deg
-off, and some face the wrong way (the azimuth turned by about 180 deg). Refinement renders the mesh at
-candidate rotations around each starting viewpoint, frames each render as the network's crop frames
-the object (``camera.network_crop_box`` of the render's box), and scores it by the cosine between the
-match encoder's spatial features of the render and of the query crop: the features the network
-already uses to compare the query with its views (:class:`pfs_cli.model.encoders.SpatialMatchEncoder`,
-grey input, so textures and colours count little). A greedy search climbs from each start, moving by
-small rotations about the camera's axes (no gimbal trouble near the poles). The starts are the network's
-viewpoint, the same viewpoint turned 180 deg in azimuth, and the network's best alternative that lies
-elsewhere. The winner is the result with the highest score plus a small weight times the network's log
-probability of it: render scores alone let the flip win too often where they nearly tie.
+off, and some face the wrong way (the azimuth turned by about 180 deg). Refinement compares the query
+crop with grey renders of the mesh, each framed as the network's crop frames the object
+(``camera.network_crop_box`` of the render's box) and scored by the cosine of their unit features: the
+fine-tuned comparator's when the weights ship one (:class:`pfs_cli.model.encoders.MatchComparator`, the
+default's do), else the network's match encoder's (grey input, so textures and colours count little).
 
-Weights that ship a comparator (:class:`pfs_cli.model.encoders.MatchComparator`, the default's do) then
-polish the winner: a finer climb of the comparator's score, whose features were fine-tuned to rank renders
-a few degrees apart, where the match features are noisy (session 11).
+The default (``search: bank``, session 19): the renders are made once per shape, over a grid of
+viewpoints, and kept as features in the shape embedding (the **template bank**,
+:mod:`pfs_cli.predict.templates`); per photo, the **global search** turns the query through a window of
+in-plane angles, scores every template in one matrix product, adds ``search_belief_weight`` x the network's
+smooth log belief, and takes the best cell, its angles refined below the grid step. Two renders score the
+answer and the network's own viewpoint for the record. ``polish_after_search`` adds a rendered **polish**.
 
-Glossary of refinement: **refinement** is the whole render-and-compare step after the network; a
-**start** is a viewpoint it begins from; the **search** is the greedy **climb** (accepted moves of
-shrinking step sizes) of the match score from each start; the **choice** takes the best start's result
-by score + ``prior_weight`` x log belief; the **polish** is the final, finer climb of the comparator's
-score (plus ``polish_prior_weight`` x the smooth belief).
+The earlier search (``search: climb``, sessions 8-17, kept to compare): a greedy climb of the match score
+from three **starts** (the network's viewpoint, its azimuth flip, its best distinct alternative), moving
+by small rotations about the camera's axes, the **choice** of the best result by score + ``prior_weight``
+x log belief, then the comparator's polish. It renders the mesh about 380 times per photo.
+
+Glossary of refinement: **refinement** is the whole render-and-compare step after the network; the
+**template bank** is the per-shape renders kept as features; the **search** is the global search over
+them (``bank``) or the greedy **climb** from each **start** (``climb``); the **polish** is a finer
+climb of the comparator's score (plus ``polish_prior_weight`` x the smooth belief) with renders.
 
 Renders are grey, shaded from a depth-only pass like the views (several times faster than lit renders
-on llvmpipe). Measured in benchmarks/trials.md (sessions 8, 9 and 11) and benchmarks/accuracy.md.
+on llvmpipe), of the mesh's simplified copy (:meth:`pfs_cli.mesh.Mesh.simplified`). Measured in
+benchmarks/trials.md (sessions 8-19) and benchmarks/accuracy.md.
 """
 
 from __future__ import annotations
@@ -76,11 +79,20 @@ class RefineConfig:
     bank_azimuth_step_deg: float = 15.0
     bank_elevations_deg: tuple[float, ...] = (-30.0, -15.0, 0.0, 15.0, 30.0, 45.0, 60.0, 75.0)
     search_inplane_step_deg: float = 15.0
+    # how many of those turns the search scores: the window of the ring around the peak of the network's
+    # in-plane belief (7: +-45 deg; on valset-w 7 of 24 gave the same answers as all 24, session 19); 0 = all
+    search_inplane_turns: int = 7
     # The global search ranks cells by template score + search_belief_weight x the network's smooth log
-    # belief, keeps ``polish_candidates`` cells at least ``candidate_min_sep_deg`` apart and polishes each.
-    search_belief_weight: float = 0.1
-    polish_candidates: int = 2
+    # belief, keeps ``polish_candidates`` cells at least ``candidate_min_sep_deg`` apart and polishes each
+    # (0.02: the middle of the plateau 0.015-0.025 on valset-w, session 19, benchmarks/trials.md).
+    search_belief_weight: float = 0.02
+    polish_candidates: int = 1
     candidate_min_sep_deg: float = 25.0
+    # Polish the search's best ``polish_candidates`` by renders (the comparator's climb at polish_steps_deg)?
+    # Off: the search's answer as it is (two renders, to score it and the network's answer). On valset-w the
+    # polish of the best candidate gained 1 of 216 samples (87.5% / 9.4 deg against 87.0% / 9.4) for about 60
+    # renders a photo, so it is off (session 19, benchmarks/trials.md).
+    polish_after_search: bool = False
     # "bank": the global search over the template bank, then the polish of its candidates; "climb": the
     # greedy climbs from the network's starts (sessions 8-17), kept to compare.
     search: str = "bank"
@@ -100,8 +112,8 @@ class RefineConfig:
             raise ValueError("bank_azimuth_step_deg and search_inplane_step_deg must be in (0, 90]")
         if not self.bank_elevations_deg or any(not -90 <= e <= 90 for e in self.bank_elevations_deg):
             raise ValueError(f"bank_elevations_deg must be in [-90, 90], got {self.bank_elevations_deg}")
-        if self.polish_candidates < 1 or self.search_belief_weight < 0:
-            raise ValueError("polish_candidates >= 1 and search_belief_weight >= 0 are needed")
+        if self.polish_candidates < 1 or self.search_belief_weight < 0 or self.search_inplane_turns < 0:
+            raise ValueError("polish_candidates >= 1, search_belief_weight >= 0 and search_inplane_turns >= 0 are needed")
 
     @classmethod
     def from_dict(cls, d: dict | None, source: str = "refine settings") -> "RefineConfig":
@@ -257,20 +269,30 @@ class Refiner:
         return build_bank(self, mesh, self.cfg.bank_azimuth_step_deg, self.cfg.bank_elevations_deg)
 
     def refine_with_bank(self, mesh, query, bank, dec, j: int, distance: float | None = None) -> RefineResult:
-        """Refine sample ``j`` of a decoded batch by the global search over ``bank`` (its template bank),
-        then the polish of the search's candidates: climbs of the score (the bank's scorer) + polish_prior_weight
-        x the network's smooth belief, at ``polish_steps_deg``; the best polished candidate wins. The query
-        crop ``query`` [3, S, S] is in [0, 1]."""
+        """Refine sample ``j`` of a decoded batch by the global search over ``bank`` (its template bank): the
+        query turned through the window of in-plane angles around the network's belief, scored against every
+        template, the best cell's angles refined below the grid. With ``polish_after_search``, the search's best
+        ``polish_candidates`` are then polished (climbs of the score + polish_prior_weight x the network's smooth
+        belief at ``polish_steps_deg``) and the best polished one wins. The query crop ``query`` [3, S, S] is in
+        [0, 1]."""
         from .templates import rotate_crops, search_bank
 
         cfg = self.cfg
         distance = float(distance or cfg.distance_radii)
         n_in = max(1, int(round(360.0 / cfg.search_inplane_step_deg)))
-        inplane = np.array([((k * 360.0 / n_in) + 180.0) % 360.0 - 180.0 for k in range(n_in)])
-        q_turned = self.features(rotate_crops(query, -inplane)).numpy()
+        step = 360.0 / n_in
+        ring = np.array([((k * step) + 180.0) % 360.0 - 180.0 for k in range(n_in)])
         probs = [p[j] for p in dec.bin_probs] if dec.bin_probs else None
+        inplane = ring
+        if probs is not None and 0 < cfg.search_inplane_turns < n_in:  # a window around the belief's peak
+            from .templates import belief_terms
+
+            peak = int(np.argmax(belief_terms(probs[2], "inplane", ring)))
+            half = cfg.search_inplane_turns // 2
+            inplane = ring[[(peak + d) % n_in for d in range(-half, cfg.search_inplane_turns - half)]]
+        q_turned = self.features(rotate_crops(query, -inplane)).numpy()
         sr = search_bank(bank, q_turned, inplane, probs, cfg.search_belief_weight, cfg.polish_candidates,
-                         cfg.candidate_min_sep_deg)
+                         cfg.candidate_min_sep_deg, step)
         q = self.features(query[None].float())[0]
         renders = 0
         w = cfg.polish_prior_weight if dec.bin_probs else 0.0
@@ -289,6 +311,11 @@ class Refiner:
 
         starts = [viewpoint_to_rotation(v) for v, _, _ in sr.candidates]
         network_R = viewpoint_to_rotation(dec.viewpoint(j))
+        if not cfg.polish_after_search or not cfg.polish_steps_deg:  # the answer as found; two renders score it
+            s_best, network_score = (float(x) for x in score([starts[0], network_R]))  # and the network's
+            return RefineResult(sr.candidates[0][0], s_best, "search candidate 1", network_score, renders,
+                                float(dec.log_prior(j, sr.candidates[0][0])), f"{self.scorer_name} (template search)",
+                                search=sr.as_dict())
         first = total(starts + [network_R])
         network_score = float(first[-1] - w * belief([network_R])[0])
         best = None

@@ -81,7 +81,7 @@ def rotate_crops(crop, angles_deg):
     return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
 
 
-def _belief_terms(bin_probs_row, name: str, values_deg) -> np.ndarray:
+def belief_terms(bin_probs_row, name: str, values_deg) -> np.ndarray:
     """log of one angle's bin probabilities interpolated linearly between bin centres at ``values_deg``
     (circular for azimuth and in-plane, held at the ends for elevation): the terms of
     :meth:`pfs_cli.model.decode.DecodedViewpoints.log_belief`, vectorised."""
@@ -120,18 +120,20 @@ class SearchResult:
 
 
 def search_bank(bank: TemplateBank, query_features: np.ndarray, inplane_deg: np.ndarray, bin_probs=None,
-                belief_weight: float = 0.0, n_candidates: int = 3, min_sep_deg: float = 25.0) -> SearchResult:
+                belief_weight: float = 0.0, n_candidates: int = 3, min_sep_deg: float = 25.0,
+                inplane_step_deg: float | None = None) -> SearchResult:
     """The global search of one query. ``query_features`` [K, D]: unit features of the query turned by
-    ``-inplane_deg[k]`` (:func:`rotate_crops`); ``bin_probs``: the network's per-angle bin probabilities of
-    this query (azimuth, elevation, in-plane rows), or None for the scores alone."""
+    ``-inplane_deg[k]`` (:func:`rotate_crops`), consecutive angles ``inplane_step_deg`` apart (None: the whole
+    ring, 360 / K); a window of the ring is not circular. ``bin_probs``: the network's per-angle bin
+    probabilities of this query (azimuth, elevation, in-plane rows), or None for the scores alone."""
     A, E = len(bank.azimuths_deg), len(bank.elevations_deg)
     K = len(inplane_deg)
     scores = (np.asarray(query_features, np.float32) @ bank.features.astype(np.float32).T).reshape(K, E, A)
     total = scores.astype(np.float64)
     if bin_probs is not None and belief_weight > 0:
-        la = _belief_terms(bin_probs[0], "azimuth", bank.azimuths_deg)
-        le = _belief_terms(bin_probs[1], "elevation", bank.elevations_deg)
-        li = _belief_terms(bin_probs[2], "inplane", inplane_deg)
+        la = belief_terms(bin_probs[0], "azimuth", bank.azimuths_deg)
+        le = belief_terms(bin_probs[1], "elevation", bank.elevations_deg)
+        li = belief_terms(bin_probs[2], "inplane", inplane_deg)
         total = total + belief_weight * (li[:, None, None] + le[None, :, None] + la[None, None, :])
     order = np.argsort(total, axis=None)[::-1]
     picked, rots = [], []
@@ -157,7 +159,8 @@ def search_bank(bank: TemplateBank, query_features: np.ndarray, inplane_deg: np.
             rots.append(R)
             if len(picked) >= max(2, n_candidates):
                 break
-    cands = [(_subgrid(total, bank, inplane_deg, *c), float(total[c]), float(scores[c])) for c in picked]
+    step = 360.0 / K if inplane_step_deg is None else float(inplane_step_deg)
+    cands = [(_subgrid(total, bank, inplane_deg, step, *c), float(total[c]), float(scores[c])) for c in picked]
     (k, e, a), second = picked[0], picked[1] if len(picked) > 1 else None
     cell = Viewpoint(float(bank.azimuths_deg[a]), float(bank.elevations_deg[e]), float(inplane_deg[k]))
     ru = None if second is None else Viewpoint(float(bank.azimuths_deg[second[2]]),
@@ -167,9 +170,10 @@ def search_bank(bank: TemplateBank, query_features: np.ndarray, inplane_deg: np.
                         None if second is None else float(total[k, e, a] - total[second]), bank.n_templates, K)
 
 
-def _subgrid(total: np.ndarray, bank: TemplateBank, inplane_deg, k: int, e: int, a: int) -> Viewpoint:
+def _subgrid(total: np.ndarray, bank: TemplateBank, inplane_deg, in_step: float, k: int, e: int, a: int) -> Viewpoint:
     """The cell's angles moved by a parabola through its neighbours' totals along each axis (at most half a
-    step; circular in azimuth and in-plane, not past the first or last elevation)."""
+    step; circular in azimuth, and in-plane when the turns make the whole ring; not past the first or last
+    elevation, nor past the ends of a window of in-plane turns)."""
     K, E, A = total.shape
 
     def vertex(lo, mid, hi) -> float:
@@ -177,9 +181,11 @@ def _subgrid(total: np.ndarray, bank: TemplateBank, inplane_deg, k: int, e: int,
         return 0.0 if den >= -1e-12 else float(np.clip(0.5 * (lo - hi) / den, -0.5, 0.5))
 
     az_step = 360.0 / A
-    in_step = float(inplane_deg[1] - inplane_deg[0]) if K > 1 else 0.0
     da = vertex(total[k, e, (a - 1) % A], total[k, e, a], total[k, e, (a + 1) % A]) * az_step
-    di = vertex(total[(k - 1) % K, e, a], total[k, e, a], total[(k + 1) % K, e, a]) * in_step if K > 2 else 0.0
+    ring = abs(K * in_step - 360.0) < 1e-6
+    di = 0.0
+    if K > 2 and (ring or 0 < k < K - 1):
+        di = vertex(total[(k - 1) % K, e, a], total[k, e, a], total[(k + 1) % K, e, a]) * in_step
     de = 0.0
     if 0 < e < E - 1:
         el = bank.elevations_deg
