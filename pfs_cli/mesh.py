@@ -139,6 +139,11 @@ class Mesh:
             self._simplified[max_faces] = copy
         return copy
 
+    @property
+    def simplified_copies(self) -> tuple:
+        """The simplified copies made so far (:meth:`simplified`), so a renderer can forget their scenes too."""
+        return tuple(self._simplified.values())
+
     def sample_points(self, n: int = 2500, seed: int = 0) -> np.ndarray:
         """``n`` points on the surface, norm frame, (n, 3) float32, reproducible for a seed."""
         import trimesh

@@ -157,6 +157,11 @@ class Renderer:
         (pyrender's EGL delete calls eglTerminate, which would kill every other context too)."""
         self._scenes.clear()
 
+    @property
+    def n_scenes(self) -> int:
+        """How many scenes are cached (one per mesh and style)."""
+        return len(self._scenes)
+
     def forget(self, mesh=None) -> None:
         """Drop the cached scenes of ``mesh`` (every style), or all of them when ``mesh`` is None.
 
@@ -166,7 +171,7 @@ class Renderer:
         if mesh is None:
             self._scenes.clear()
             return
-        meshes = [mesh, *getattr(mesh, "_simplified", {}).values()]
+        meshes = [mesh, *getattr(mesh, "simplified_copies", ())]
         for key in [k for k, entry in self._scenes.items() if any(entry.mesh is m for m in meshes)]:
             del self._scenes[key]
 

@@ -70,7 +70,7 @@ def test_a_dense_mesh_is_simplified_under_the_limit_with_the_same_silhouette(ren
             assert a.sum() > 0.02 * size * size
             assert iou(a, b) >= 0.97, (size, vp, iou(a, b))
     renderer.forget(mesh)
-    assert not renderer._scenes
+    assert renderer.n_scenes == 0
 
 
 def test_the_copy_keeps_the_frames_and_is_cached(dense_meshes):
