@@ -168,8 +168,9 @@ class Quotient:
         S = self.discrete[d]
         if self.K is None:
             return S
-        Rc = np.eye(3) + math.sin(theta) * self.K + (1 - math.cos(theta)) * (self.K @ self.K)
-        return Rc @ S
+        from ..pose import axis_angle_to_rotation
+
+        return axis_angle_to_rotation(self.axis, math.degrees(theta)) @ S
 
     def distances_deg(self, A, Bs) -> np.ndarray:
         """The geodesic distance (degrees) of ``A``'s class to each of ``Bs`` [N, 3, 3]: min over S."""
