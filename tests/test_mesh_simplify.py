@@ -69,8 +69,9 @@ def test_a_dense_mesh_is_simplified_under_the_limit_with_the_same_silhouette(ren
             b = renderer.render_grey(simple, R, 2.0, size).mask
             assert a.sum() > 0.02 * size * size
             assert iou(a, b) >= 0.97, (size, vp, iou(a, b))
-    renderer.forget(mesh)
-    assert renderer.n_scenes == 0
+    held = renderer.n_scenes
+    renderer.forget(mesh)  # drops the mesh's scene and its copy's (the cache holds up to 9, both just used)
+    assert held - renderer.n_scenes == 2
 
 
 def test_the_copy_keeps_the_frames_and_is_cached(dense_meshes):
