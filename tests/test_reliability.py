@@ -146,7 +146,8 @@ def _folder(tmp_path, n):
 
 
 def test_interrupted_folder_run_keeps_its_records_and_a_rerun_skips_them(tmp_path, horse_npz):
-    n = 16  # enough that the run is still going when it is interrupted (one photo a batch: 0.1-1 s each)
+    n = 48  # enough that the run is still going when it is interrupted, even on a loaded machine (one photo a
+    # batch: 0.1-1 s each; with 16, a run beside other jobs once finished before the signal landed)
     folder = _folder(tmp_path, n)
     out = tmp_path / "poses.jsonl"
     args = [*PFS, "predict", str(folder), str(horse_npz), "--bbox", BOX, "--out", str(out),
