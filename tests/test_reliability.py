@@ -152,7 +152,12 @@ def test_interrupted_folder_run_keeps_its_records_and_a_rerun_skips_them(tmp_pat
     out = tmp_path / "poses.jsonl"
     args = [*PFS, "predict", str(folder), str(horse_npz), "--bbox", BOX, "--out", str(out),
             "--no-refine", "--no-tta", "--batch-size", "1"]
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # Ctrl-C in a shell: the child starts with SIGINT's default action, whatever this test process inherited
+    # (an ignored SIGINT is inherited across exec, and Python then installs no KeyboardInterrupt handler; in the
+    # full suite the run once ignored the signal and finished with 0, which a run of this module alone never did)
+    parent_sigint = signal.getsignal(signal.SIGINT)
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
         if out.exists() and out.read_text().count("\n") >= 2:
@@ -161,7 +166,7 @@ def test_interrupted_folder_run_keeps_its_records_and_a_rerun_skips_them(tmp_pat
     assert proc.poll() is None, "the run ended before it could be interrupted"
     proc.send_signal(signal.SIGINT)
     proc.communicate(timeout=60)
-    assert proc.returncode == 130
+    assert proc.returncode == 130, (proc.returncode, parent_sigint)
     kept = [json.loads(x) for x in out.read_text().splitlines()]  # every line whole and valid
     assert 2 <= len(kept) < n
     # a kill mid-line leaves a partial last line: the rerun drops it and resumes
