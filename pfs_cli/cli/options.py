@@ -33,9 +33,10 @@ TtaPassesOpt = Annotated[int, typer.Option("--tta-passes", help="Test-time passe
                                            "shape-side work of 8) or 1 (= --no-tta).")]
 
 
-RefineOpt = Annotated[bool, typer.Option("--refine/--no-refine", help="Refine each viewpoint by rendering the mesh "
-                                         "around it and comparing with the crop (more accurate: benchmarks/accuracy.md; "
-                                         "about 360 grey renders, some 2-5 s per image on 2 cores: benchmarks/speed.md).")]
+RefineOpt = Annotated[bool, typer.Option("--refine/--no-refine", help="Refine each viewpoint against renders of the "
+                                         "mesh made once per shape (the template bank, stored by embed-shape): every "
+                                         "viewpoint is searched (more accurate: benchmarks/accuracy.md; about 0.2 s and "
+                                         "2 renders per image on 2 cores, the bank about 4 s once: benchmarks/speed.md).")]
 
 
 SymmetryOpt = Annotated[str, typer.Option("--symmetry", help="The shape's rotational symmetry: auto (detected "
