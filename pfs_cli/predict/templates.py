@@ -138,27 +138,19 @@ def search_bank(bank: TemplateBank, query_features: np.ndarray, inplane_deg: np.
     order = np.argsort(total, axis=None)[::-1]
     picked, rots = [], []
     quotient = bank.quotient  # a symmetric shape: basins are classes (pfs_cli.predict.symmetric.Quotient)
-    cells = [np.unravel_index(flat, total.shape) for flat in order[: 4000]]
-    if quotient is not None:  # the symmetry-aware distance of every cell to each pick, vectorised
-        R_all = np.stack([viewpoint_to_rotation(Viewpoint(float(bank.azimuths_deg[a]), float(bank.elevations_deg[e]),
-                                                          float(inplane_deg[k]))) for k, e, a in cells])
-        alive = np.ones(len(cells), dtype=bool)
-    for n, (k, e, a) in enumerate(cells):
-        if quotient is not None:
-            if not alive[n]:
+    for flat in order[: 4000]:
+        k, e, a = np.unravel_index(flat, total.shape)
+        R = viewpoint_to_rotation(Viewpoint(float(bank.azimuths_deg[a]), float(bank.elevations_deg[e]),
+                                            float(inplane_deg[k])))
+        if rots:  # the distance to each pick, symmetry-aware where the shape has symmetries
+            far = quotient.distances_deg(R, np.stack(rots)) if quotient is not None else \
+                [geodesic_error_deg(R, Q) for Q in rots]
+            if not all(d > min_sep_deg for d in far):
                 continue
-            picked.append((int(k), int(e), int(a)))
-            alive &= quotient.distances_deg(R_all[n], R_all) > min_sep_deg
-            if len(picked) >= max(2, n_candidates):
-                break
-            continue
-        vp = Viewpoint(float(bank.azimuths_deg[a]), float(bank.elevations_deg[e]), float(inplane_deg[k]))
-        R = viewpoint_to_rotation(vp)
-        if all(geodesic_error_deg(R, Q) > min_sep_deg for Q in rots):
-            picked.append((int(k), int(e), int(a)))
-            rots.append(R)
-            if len(picked) >= max(2, n_candidates):
-                break
+        picked.append((int(k), int(e), int(a)))
+        rots.append(R)
+        if len(picked) >= max(2, n_candidates):
+            break
     step = 360.0 / K if inplane_step_deg is None else float(inplane_step_deg)
     cands = [(_subgrid(total, bank, inplane_deg, step, *c), float(total[c]), float(scores[c])) for c in picked]
     (k, e, a), second = picked[0], picked[1] if len(picked) > 1 else None
