@@ -93,6 +93,33 @@ def draw_overlay(photo, mesh, R_norm2cam, t_norm2cam, intrinsics: Intrinsics, re
     return sheet
 
 
+def add_caption(image, text: str, confidence: float | None = None):
+    """``image`` (PIL RGB) with ``text`` in a dark band at its top left, the band's edge coloured by
+    ``confidence`` (green >= 0.7, amber >= 0.4, red below; grey when None). Returns a new image."""
+    from PIL import ImageDraw, ImageFont
+
+    out = image.convert("RGB").copy()
+    d = ImageDraw.Draw(out)
+    size = max(11, min(28, out.height // 24))
+    try:
+        font = ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1
+        font = ImageFont.load_default()
+    x0, y0, x1, y1 = d.textbbox((6, 4), text, font=font)
+    color = (150, 150, 150) if confidence is None else (60, 200, 80) if confidence >= 0.7 else \
+        (240, 170, 30) if confidence >= 0.4 else (230, 50, 40)
+    d.rectangle([0, 0, x1 + 6, y1 + 5], fill=(20, 20, 20))
+    d.rectangle([0, y1 + 3, x1 + 6, y1 + 5], fill=color)
+    d.text((6, 4), text, fill=(255, 255, 255), font=font)
+    return out
+
+
+def confidence_caption(confidence: dict | None) -> tuple[str, float | None]:
+    """The overlay's caption of a record's ``confidence`` and the number it is coloured by."""
+    c = None if not confidence else confidence.get("overall")
+    return ("confidence: n/a (no calibration)" if c is None else f"confidence {float(c):.2f}"), c
+
+
 # --- reading and checking a pose record -----------------------------------------------------------
 
 # How far a record's R_obj2cam may be from orthonormal (max |R^T R - I|) and still be taken as a

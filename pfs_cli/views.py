@@ -15,6 +15,8 @@ A *grid* is a denser ring: ``(E, A, S, S[, 3])`` views at E elevations x azimuth
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .pose import camera_direction
@@ -70,3 +72,13 @@ def _camera_cosines(angles_deg: np.ndarray, view_azimuths_deg, view_elevations_d
     views = np.stack([camera_direction(a, e) for a, e in zip(view_azimuths_deg, view_elevations_deg)])
     q = np.stack([camera_direction(float(a), float(e)) for a, e, _ in np.asarray(angles_deg)])
     return np.clip(q @ views.T, -1.0, 1.0)
+
+
+def tta_grid_step_deg(view_azimuths_deg, shifts_deg) -> int:
+    """The largest whole-degree azimuth step whose grid holds every view azimuth, shifted and mirrored."""
+    step = 0
+    for a in [*view_azimuths_deg, *shifts_deg]:
+        if abs(a - round(a)) > 1e-9:
+            raise ValueError(f"test-time augmentation needs whole-degree view azimuths and shifts, got {a}")
+        step = math.gcd(step, int(round(float(a))) % 360)
+    return step or 360

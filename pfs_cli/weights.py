@@ -66,6 +66,8 @@ class LoadedWeights:
     path: Path
     # the refinement's fine-tuned comparator (its own file, named in the manifest), or None
     comparator: MatchComparator | None = None
+    # the confidence calibration (pfs_cli.predict.confidence; its own JSON file, named in the manifest), or None
+    calibration: Any = None
 
     @property
     def comparator_sha256(self) -> str | None:
@@ -195,7 +197,8 @@ def load_weights(name_or_path: str | os.PathLike | None = None, device: str | to
     comparator = load_comparator(manifest, path, verify_hash=verify_hash)
     if comparator is not None:
         comparator.to(device)
-    return LoadedWeights(model=model, config=config, manifest=manifest, path=path, comparator=comparator)
+    return LoadedWeights(model=model, config=config, manifest=manifest, path=path, comparator=comparator,
+                         calibration=load_calibration(manifest, path, verify_hash=verify_hash))
 
 
 COMPARATOR_KEY = "refine_comparator"
@@ -256,6 +259,55 @@ def save_comparator(comparator: MatchComparator, weights_path: str | os.PathLike
     }
     text = json.dumps(manifest, indent=2, sort_keys=False) + "\n"
     write_text_atomic(manifest_path(weights_path), text)
+    return path
+
+
+CALIBRATION_KEY = "confidence"
+
+
+def calibration_path(weights_path: str | os.PathLike) -> Path:
+    """``<dir>/<stem>.confidence.json`` beside ``<dir>/<stem>.pt``."""
+    p = Path(weights_path)
+    return p.with_name(p.stem + ".confidence.json")
+
+
+def load_calibration(manifest: dict[str, Any], weights_path: str | os.PathLike, verify_hash: bool = True):
+    """The confidence calibration (:class:`pfs_cli.predict.confidence.Calibration`) that the manifest names
+    (``confidence``), hash-checked and validated; None when the manifest names none."""
+    from pfs_cli.predict.confidence import Calibration
+
+    entry = manifest.get(CALIBRATION_KEY)
+    if entry is None:
+        return None
+    mp = manifest_path(weights_path)
+    if not isinstance(entry, dict) or not {"file", "sha256"} <= set(entry):
+        raise WeightsError(f"{mp}: '{CALIBRATION_KEY}' needs file and sha256; restore the original .json")
+    path = Path(weights_path).parent / str(entry["file"])
+    if not path.is_file():
+        raise WeightsError(f"{path}: the confidence calibration named in {mp.name} is missing; keep it beside the weights")
+    if verify_hash and file_sha256(path) != entry["sha256"]:
+        raise WeightsError(f"{path}: sha256 does not match {mp.name}'s {CALIBRATION_KEY}; the file is corrupt or "
+                           "not the one the manifest describes: restore it")
+    try:
+        return Calibration.read(path)
+    except ValueError as e:
+        raise WeightsError(f"{e}; restore the original file") from None
+
+
+def save_calibration(calibration, weights_path: str | os.PathLike, metrics: dict[str, Any] | None = None) -> Path:
+    """Write ``calibration`` beside the weight file and name it in the weights' manifest (both atomically;
+    the network's file and sha256 are unchanged). Returns the calibration's path."""
+    manifest = read_manifest(weights_path)
+    path = calibration_path(weights_path)
+    write_text_atomic(path, json.dumps(calibration.as_dict(), indent=1) + "\n")
+    manifest[CALIBRATION_KEY] = {
+        "file": path.name,
+        "sha256": file_sha256(path),
+        "size_bytes": path.stat().st_size,
+        "metrics": dict(metrics or {}),
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+    }
+    write_text_atomic(manifest_path(weights_path), json.dumps(manifest, indent=2, sort_keys=False) + "\n")
     return path
 
 

@@ -8,6 +8,7 @@ import sys
 import pytest
 
 from bop_fixture import make_tiny_bop
+from cli_helpers import calibrated_copy
 
 PFS = [sys.executable, "-m", "pfs_cli"]
 
@@ -19,7 +20,8 @@ def weights(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("w")
     small = dict(resnet_width=8, image_size_px=64, view_size_px=32)
-    return (make_random_weights(d / "mv.pt", ModelConfig(**small), seed=1),
+    # the evaluated weights carry a (stand-in) confidence calibration: the summary's confidence fields are numbers
+    return (calibrated_copy(d / "cal", make_random_weights(d / "mv.pt", ModelConfig(**small), seed=1)),
             make_random_weights(d / "none.pt", ModelConfig(encoder="none", **small), seed=2))
 
 
@@ -45,8 +47,16 @@ def test_eval_bop_prints_the_documented_summary_and_writes_the_report(tmp_path, 
     assert s["baselines"]["random_shape"]["weights"] == s["weights"]
     for base in s["baselines"].values():
         assert base["n_instances"] == s["n_instances"] and {"acc_pi6", "median_err_deg", "add_01d", "per_object"} <= set(base)
-    for f in ("report.json", "report.md", "accuracy_curve.png", "per_object.png", "contact_sheet.png"):
+    for f in ("report.json", "report.md", "accuracy_curve.png", "per_object.png", "contact_sheet.png",
+              "reliability.png", "coverage.png"):
         assert (tmp_path / "rep" / f).is_file()
+    # confidence.overall of every instance, summarised; the baseline's weights have no calibration
+    assert s["confidence_n"] == s["n_instances"] and 0.0 <= s["ece"] <= 1.0
+    assert s["confidence_auroc"] is None or 0.0 <= s["confidence_auroc"] <= 1.0
+    assert set(s["acc_pi6_at_coverage"]) == {"50", "80"} and len(s["reliability"]) == 10
+    assert sum(b["n"] for b in s["reliability"]) == s["n_instances"]
+    assert s["baselines"]["baseline"]["confidence_n"] == 0
+    assert "## Confidence" in (tmp_path / "rep" / "report.md").read_text()
 
 
 def test_eval_bop_bad_folder_is_one_line(tmp_path, weights):

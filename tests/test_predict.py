@@ -326,7 +326,7 @@ def test_fewer_tta_passes_use_their_rows_of_an_embedding(tmp_path, weights, hors
 
 def test_tta_grid_step_is_the_largest_that_holds_every_shifted_view():
     from pfs_cli.model import PAPER_VIEW_AZIMUTHS_DEG
-    from pfs_cli.predict.predictor import tta_grid_step_deg
+    from pfs_cli.views import tta_grid_step_deg
 
     assert tta_grid_step_deg(PAPER_VIEW_AZIMUTHS_DEG, (0, 15, 30, 45)) == 15
     assert tta_grid_step_deg(PAPER_VIEW_AZIMUTHS_DEG, (0, 30)) == 30

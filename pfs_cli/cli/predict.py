@@ -50,6 +50,11 @@ def predict_cmd(
     tta_passes: TtaPassesOpt = 8,
     refine: RefineOpt = True,
     symmetry: SymmetryOpt = "auto",
+    min_confidence: Annotated[Optional[float], typer.Option(
+        "--min-confidence", min=0.0, max=1.0,
+        help="Flag answers whose confidence.overall (the calibrated probability that the rotation error is below "
+             "30 deg) is below this: \"low_confidence\": true in the record, listed at the end and, for a folder "
+             "with --out, in <out>.low_confidence.txt.")] = None,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="A folder run: start --out afresh instead of "
                                             "skipping the images it already holds.")] = False,
     as_json: JsonOpt = False,
@@ -141,6 +146,8 @@ def predict_cmd(
                 for x in batch:
                     x.load_ms = load_ms  # the batch's mean, as recorded before
                 for x, (rec, problem) in zip(batch, estimator.estimate_batch(batch, opened, top_k, overlay_dir)):
+                    if min_confidence is not None:
+                        rec["low_confidence"] = is_low_confidence(rec, min_confidence)
                     if problem:
                         failures.append((x.name, problem))
                     records.append(rec)
@@ -167,10 +174,40 @@ def predict_cmd(
                       + (f" ({len(files) - len(todo)} done before)" if len(todo) < len(files) else "")
                       + (f", {len(skipped)} non-image files skipped" if skipped else "")
                       + (f"; records in {out}" if out is not None and (records or previous) else ""))
+    if min_confidence is not None:
+        report_low_confidence(previous + records, min_confidence, None if single else out, console)
     for f, why in failures:
         print(f"failed: {why}" if str(f) in why else f"failed: {f}: {why}", file=sys.stderr)
     if failures:
         raise typer.Exit(1)
+
+
+def is_low_confidence(rec: dict, threshold: float) -> bool | None:
+    """Whether a record's confidence.overall is below ``threshold`` (None: the weights give no overall)."""
+    c = (rec.get("confidence") or {}).get("overall")
+    return None if c is None else bool(float(c) < threshold)
+
+
+def report_low_confidence(records: list[dict], threshold: float, out: Path | None, console) -> None:
+    """The end of a run with --min-confidence: how many answers need a look, those listed (a folder run with
+    --out: in ``<out>.low_confidence.txt``, written atomically, one ``image<TAB>confidence`` per line)."""
+    from ..io import write_text_atomic
+
+    low = [r for r in records if is_low_confidence(r, threshold)]
+    unknown = sum(is_low_confidence(r, threshold) is None for r in records)
+    msg = f"{len(low)} of {len(records)} answers have confidence below {threshold:g}: check them by eye"
+    if unknown:
+        msg += f" ({unknown} without a calibrated confidence: these weights ship no calibration)"
+    if out is not None:
+        path = out.with_name(out.name + ".low_confidence.txt")
+        lines = [f"# confidence.overall < {threshold:g} ({len(low)} of {len(records)} records of {out.name})"]
+        lines += [f"{r['image']}\t{float(r['confidence']['overall']):.4f}" for r in low]
+        write_text_atomic(path, "\n".join(lines) + "\n")
+        msg += f"; listed in {path}"
+    console.print(msg)
+    if out is None:
+        for r in low[:50]:
+            console.print(f"  low confidence {float(r['confidence']['overall']):.2f}: {r['image']}")
 
 
 def list_images(path: Path):

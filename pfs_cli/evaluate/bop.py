@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from . import metrics as ev
+from .confidence import confidence_metrics, write_confidence_figures
 from .bop_format import BopError, BopInstance, BopObject, load_bop_dataset, load_model_points
 from .runner import Method, Sample, run
 
@@ -42,6 +43,7 @@ def _estimate_fields(est) -> tuple[np.ndarray, np.ndarray | None, dict]:
         "frame": est.frame,
         "viewpoint": est.viewpoint.as_dict(),
         "confidence": dict(est.confidence) or None,
+        "confidence_features": getattr(est, "confidence_features", None),
         "t_source": est.t_note,
     }
     return R_orig2cam, t_orig2cam, extra
@@ -57,11 +59,17 @@ def _gt_viewpoint(mesh, inst: BopInstance) -> dict:
     return rotation_to_viewpoint(egocentric_to_allocentric(R_norm2cam, ray)).as_dict()
 
 
+def _overall(record: dict):
+    """A record's ``confidence.overall`` (None when the predictor gave none)."""
+    return (record["pred"].get("confidence") or {}).get("overall")
+
+
 def _summaries(records: list[dict], objects: dict[int, BopObject], eval_ids: list[int], detected: dict) -> dict:
     rot = [r["errors"]["rot_deg"] for r in records]
     add = [r["errors"]["add"] if r["errors"]["add"] is not None else math.nan for r in records]
     diam = [objects[r["obj_id"]].diameter for r in records]
     out = ev.summarize(rot, add, diam)
+    out.update(confidence_metrics([_overall(r) for r in records], rot))
     per = {}
     for o in eval_ids:
         rs = [r for r in records if r["obj_id"] == o]
@@ -70,6 +78,8 @@ def _summaries(records: list[dict], objects: dict[int, BopObject], eval_ids: lis
             [r["errors"]["add"] if r["errors"]["add"] is not None else math.nan for r in rs],
             objects[o].diameter,
         )
+        c = confidence_metrics([_overall(r) for r in rs], [r["errors"]["rot_deg"] for r in rs])
+        s.update({k: c[k] for k in ("confidence_auroc", "ece")})
         s["symmetric"] = objects[o].symmetric
         s["add_metric"] = "ADD-S" if objects[o].symmetric else "ADD"
         s["symmetry_source"] = objects[o].symmetry_source
@@ -344,6 +354,9 @@ def run_bop_eval(
     t0 = time.perf_counter()
     files = write_figures(out_dir, summary, records, meshes=meshes, dataset_root=ds.root,
                           contact_sheet_n=contact_sheet_n, progress=progress)
+    main = records[method_name]
+    files.update(write_confidence_figures(out_dir, summary, [_overall(r) for r in main],
+                                          [r["errors"]["rot_deg"] for r in main]))
     timing["report_s"] = time.perf_counter() - t0
     timing["total_s"] = time.perf_counter() - t_start
     timing["per_instance_ms"] = 1000.0 * timing["total_s"] / len(insts)

@@ -129,6 +129,9 @@ def markdown_report(summary: dict) -> str:
             vals = [s["per_object"].get(o, {}).get(key) for o in obj_ids]
             vals += [s.get("mean_over_objects", {}).get(key), s.get(key)]
             lines.append(f"| {name} | " + " | ".join(_fmt(v, digits) for v in vals) + " |")
+    from .confidence import confidence_markdown
+
+    lines += confidence_markdown(summary)
     base = summary.get("baselines", {})
     if base:
         lines += ["", "Baselines:"]
@@ -153,7 +156,7 @@ def _font(size: int = 13):
         return ImageFont.load_default()
 
 
-class _Plot:
+class Plot:
     """A minimal x-y plot on a Pillow image: data -> pixel mapping, axes, lines, bars, legend."""
 
     def __init__(self, img, box, xlim, ylim, title="", xlabel="", ylabel=""):
@@ -232,7 +235,7 @@ def plot_accuracy_curve(records: dict[str, list[dict]], path) -> str:
     from .metrics import ACC_THRESHOLD_DEG, accuracy_curve_pct
 
     img = Image.new("RGB", (720, 460), "white")
-    p = _Plot(img, (80, 40, 700, 390), (0, 180), (0, 100), "Cumulative rotation accuracy",
+    p = Plot(img, (80, 40, 700, 390), (0, 180), (0, 100), "Cumulative rotation accuracy",
               "rotation error threshold (deg)", "instances below threshold (%)")
     p.axes(range(0, 181, 30), range(0, 101, 20))
     p.line([ACC_THRESHOLD_DEG] * 2, [0, 100], (120, 120, 120), width=1)
@@ -264,7 +267,7 @@ def plot_error_histogram(records: dict[str, list[dict]], path, bin_deg: float = 
         h, _ = np.histogram(np.clip(e, 0, 180 - 1e-9), bins=edges)
         hists[name] = 100.0 * h / max(1, len(e))
     top = max(10.0, math.ceil(max(float(h.max()) for h in hists.values()) / 10.0) * 10.0)
-    p = _Plot(img, (80, 40, 700, 390), (0, 180), (0, top), "Rotation error histogram",
+    p = Plot(img, (80, 40, 700, 390), (0, 180), (0, top), "Rotation error histogram",
               "rotation error (deg)", "instances (%)")
     p.axes(range(0, 181, 30), np.linspace(0, top, 6).round(1).tolist())
     items = []
@@ -301,7 +304,7 @@ def plot_per_object(summary: dict, path) -> str:
     for panel, (key, title) in enumerate((("acc_pi6", "Acc_pi/6 (%)"), ("add_01d", "ADD(-S)-0.1d (%)"))):
         x0 = 70 + panel * half
         labels = [f"obj {o}{'*' if summary['per_object'][o].get('symmetric') else ''}" for o in obj_ids] + ["mean"]
-        p = _Plot(img, (x0, 40, x0 + half - 100, 400), (0, len(groups)), (0, 100), title, "", "percent" if panel == 0 else "")
+        p = Plot(img, (x0, 40, x0 + half - 100, 400), (0, len(groups)), (0, 100), title, "", "percent" if panel == 0 else "")
         p.axes([g + 0.5 for g in range(len(groups))], range(0, 101, 20), labels)
         nb = len(methods)
         bw = 0.8 / nb

@@ -140,6 +140,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     from ..data.cache import load_cache_config
     from ..pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
     from ..predict.predictor import Predictor
+    from .confidence import confidence_metrics, write_confidence_figures
     from .metrics import acc_pi6, median_error
     from .runner import Method, Sample, run
 
@@ -212,13 +213,15 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         err = geodesic_error_deg(viewpoint_to_rotation(Viewpoint(*pred)),
                                  viewpoint_to_rotation(Viewpoint(*(float(x) for x in sample.truth))))
         return {"pred_deg": pred, "network_pred_deg": network, "refine_start": None if r is None else r["start"],
-                "err_deg": float(err)}
+                "err_deg": float(err), "confidence": dict(est.confidence),
+                "confidence_features": est.confidence_features}
 
     t0 = time.perf_counter()
     method = Method("pfs", predictor, embedding, shape_of=lambda s: shape_of[s.shape])
     res = run([method], batches(), score, top_k=1)
     recs = [res.records["pfs"][i] for i in range(n)]
     errs = np.asarray([r["err_deg"] for r in recs])
+    conf = [r["confidence"].get("overall") for r in recs]
     cats = ts["categories"][ts["item"][:n]]
     per = {}
     for c in sorted(set(cats)):
@@ -236,7 +239,8 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         "testset": {"dir": str(tdir), **{k: info[k] for k in ("seed", "n_samples", "n_meshes", "created")},
                     # sets built before the field existed used the default (a light import: no GL)
                     "distance_radii": info.get("distance_radii", list(_default_distance()))},
-        "overall": {"acc_pi6": acc_pi6(errs), "median_err_deg": median_error(errs), "n": int(len(errs))},
+        "overall": {"acc_pi6": acc_pi6(errs), "median_err_deg": median_error(errs), "n": int(len(errs)),
+                    **confidence_metrics(conf, errs)},
         "per_category": per,
         "mean_over_categories": {"acc_pi6": float(np.mean([v["acc_pi6"] for v in per.values()])),
                                  "median_err_deg": float(np.mean([v["median_err_deg"] for v in per.values()]))},
@@ -248,6 +252,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     if out_dir is not None:
         from .report import write_report
 
+        report["files"] = write_confidence_figures(out_dir, report["overall"], conf, errs)
         write_report(out_dir, report, synthetic_report_markdown(report))
     return report
 
@@ -269,4 +274,9 @@ def synthetic_report_markdown(report: dict) -> str:
     m, o = report["mean_over_categories"], report["overall"]
     lines.append(f"| **mean over categories** | | **{m['acc_pi6']:.1f}** | **{m['median_err_deg']:.1f}** |")
     lines.append(f"| all samples | {o['n']} | {o['acc_pi6']:.1f} | {o['median_err_deg']:.1f} |")
+    from .confidence import confidence_markdown
+
+    lines += confidence_markdown(o)
+    figs = [v for v in (report.get("files") or {}).values() if v]
+    lines += ["", " ".join(f"![{Path(v).stem}]({Path(v).name})" for v in figs)] if figs else []
     return "\n".join(lines) + "\n"

@@ -225,7 +225,7 @@ class PoseEstimator:
         """The mesh drawn in the estimated pose over the photo, written atomically to ``path``."""
         from ..camera import assumed_intrinsics, place_in_box
         from ..images import save_image_atomic
-        from ..overlay import draw_overlay
+        from ..overlay import add_caption, confidence_caption, draw_overlay
 
         mesh = self.mesh_of(shape)
         if mesh is None:
@@ -237,4 +237,5 @@ class PoseEstimator:
         else:
             intr = assumed_intrinsics(x.image.width, x.image.height)
             R, t = place_in_box(mesh, est.R_norm2cam, est.bbox, intr, r)
-        save_image_atomic(draw_overlay(x.image, mesh, R, t, intr, r), path)
+        save_image_atomic(add_caption(draw_overlay(x.image, mesh, R, t, intr, r), *confidence_caption(est.confidence)),
+                          path)

@@ -13,7 +13,6 @@ network's input, one embedding per crop.
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from dataclasses import dataclass, field
@@ -25,6 +24,8 @@ from ..camera import (allocentric_to_egocentric, bbox_center, depth_from_box, ne
 from ..embedding import EmbeddingError, ShapeEmbedding, embedding_meta
 from ..images import resize_and_pad
 from ..pose import Viewpoint, viewpoint_to_rotation
+from ..views import tta_grid_step_deg
+from .confidence import answer_features, moved_deg
 from .refine import ALTERNATIVES_CONSIDERED, RefineConfig, Refiner, can_refine, distance_from_box
 from .symmetric import Quotient, record_symmetry
 
@@ -49,16 +50,7 @@ class PoseEstimate:
     # viewpoint, which start won, the match scores and the renders spent
     refinement: dict | None = None
     symmetry: dict | None = None  # the shape's symmetry (the record's; pfs_cli.predict.symmetric), None: none
-
-
-def tta_grid_step_deg(view_azimuths_deg, shifts_deg) -> int:
-    """The largest whole-degree azimuth step whose grid holds every view azimuth, shifted and mirrored."""
-    step = 0
-    for a in [*view_azimuths_deg, *shifts_deg]:
-        if abs(a - round(a)) > 1e-9:
-            raise ValueError(f"test-time augmentation needs whole-degree view azimuths and shifts, got {a}")
-        step = math.gcd(step, int(round(float(a))) % 360)
-    return step or 360
+    confidence_features: dict | None = None  # what confidence["overall"] was computed from (pfs_cli.predict.confidence)
 
 
 class Predictor:
@@ -86,6 +78,7 @@ class Predictor:
         self.model, self.config, self.device = fmt(lw.model), lw.config, device
         self.comparator = None if lw.comparator is None else fmt(lw.comparator)  # the refinement's, if named
         self.comparator_sha256 = lw.comparator_sha256
+        self.calibration = lw.calibration  # confidence.overall's (pfs_cli.predict.confidence), or None
         prov = lw.manifest.get("provenance", {}) or {}
         self.weights_id = {**lw.id.as_dict(), "kind": str(prov.get("kind", "unknown"))}
         self.trained = self.weights_id["kind"] not in ("random init", "smoke")
@@ -409,6 +402,10 @@ class Predictor:
             est = self._place(vp if q is None else q.canonical_viewpoint(vp), rec, bboxes[j], intrinsics[j], emb,
                               emb.mesh_frame[0])
             est.refinement, est.symmetry = refinement, None if q is None else record_symmetry(emb.meta["symmetry"])
+            est.confidence_features = answer_features(rec["confidence"], rec["alternatives"], refinement,
+                                                      moved_deg(dec.viewpoint(j), vp, q))
+            est.confidence = {**rec["confidence"], "overall": self.calibration and self.calibration.overall(
+                est.confidence_features)}
             results.append(est)
         return results
 

@@ -1,0 +1,146 @@
+"""confidence.overall: the metrics, the logistic fit, the calibration file (shipped beside weights, hash-checked),
+and what a folder run with --min-confidence writes."""
+
+import json
+import subprocess
+import sys
+
+import jsonschema
+import numpy as np
+import pytest
+
+from cli_helpers import calibrated_copy
+from conftest import ROOT, SAMPLES
+from pfs_cli.evaluate.confidence import accuracy_at_coverage, auroc, confidence_metrics, reliability_bins
+from pfs_cli.predict.confidence import (NETWORK_FEATURES, REFINED_FEATURES, Calibration, LogisticModel,
+                                        answer_features, fit_logistic)
+
+SCHEMA = json.loads((ROOT / "docs" / "pose.schema.json").read_text())
+
+
+def test_auroc_is_the_pairwise_ordering_probability():
+    rng = np.random.default_rng(0)
+    s = np.round(rng.random(60), 1)  # ties on purpose
+    h = rng.random(60) < 0.5
+    pos, neg = s[h], s[~h]
+    brute = np.mean([(p > q) + 0.5 * (p == q) for p in pos for q in neg])
+    assert auroc(s, h) == pytest.approx(brute, abs=1e-12)
+    assert auroc([0.9, 0.8, 0.2, 0.1], [1, 1, 0, 0]) == 1.0
+    assert auroc([0.1, 0.2, 0.8, 0.9], [1, 1, 0, 0]) == 0.0
+    assert auroc([0.5, 0.5], [1, 0]) == 0.5
+    assert auroc([0.3, 0.4], [1, 1]) is None
+
+
+def test_ece_coverage_and_bins_on_a_known_case():
+    # 10 answers at confidence 0.95 of which 5 right, 10 at 0.15 of which 1 right
+    conf = [0.95] * 10 + [0.15] * 10
+    err = [10.0] * 5 + [90.0] * 5 + [10.0] + [90.0] * 9
+    m = confidence_metrics(conf, err)
+    assert m["ece"] == pytest.approx(0.5 * 0.45 + 0.5 * 0.05)
+    assert m["acc_pi6_at_coverage"]["50"] == pytest.approx(50.0)
+    assert m["confidence_n"] == 20 and m["mean_confidence"] == pytest.approx(0.55)
+    bins = reliability_bins(conf, np.array(err) < 30)
+    assert [b["n"] for b in bins] == [0, 10, 0, 0, 0, 0, 0, 0, 0, 10]
+    assert bins[9]["accuracy"] == pytest.approx(0.5) and bins[1]["accuracy"] == pytest.approx(0.1)
+    assert accuracy_at_coverage([0.9, 0.1, 0.5], [1, 0, 1], 66) == 100.0
+    empty = confidence_metrics([None, None], [1.0, 2.0])
+    assert empty["confidence_n"] == 0 and empty["confidence_auroc"] is None
+
+
+def test_logistic_fit_recovers_a_known_model_and_is_calibrated():
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(4000, 2)) * [2.0, 0.5] + [1.0, -3.0]
+    z = 0.3 + 1.5 * (X[:, 0] - 1.0) - 2.0 * (X[:, 1] + 3.0)
+    y = rng.random(4000) < 1 / (1 + np.exp(-z))
+    m = fit_logistic(X, y, ("margin", "score"), l2=0.0)
+    # back to raw-unit coefficients
+    assert m.coef / m.scale == pytest.approx([1.5, -2.0], rel=0.1)
+    p = np.array([m.probability({"margin": a, "score": b}) for a, b in X])
+    assert abs(p.mean() - y.mean()) < 0.01
+    assert confidence_metrics(p, np.where(y, 0.0, 90.0))["ece"] < 0.03
+
+
+def test_features_of_refined_and_network_answers():
+    conf = {"azimuth": 0.5, "elevation": 0.8, "inplane": 0.9}
+    alts = [{"score": 0.36}, {"score": 0.09}]
+    f = answer_features(conf, alts, None, None)
+    assert set(f) == set(NETWORK_FEATURES)
+    assert f["log_bin_prob"] == pytest.approx(np.log(0.36)) and f["min_bin_prob"] == 0.5
+    assert f["alt_gap"] == pytest.approx(np.log(4.0))
+    ref = {"score": 0.6, "network_score": 0.4, "log_prior": -3.0, "search": {"margin": 0.05}}
+    g = answer_features(conf, alts[:1], ref, 12.0)
+    assert set(g) == set(REFINED_FEATURES)
+    assert g["margin"] == 0.05 and g["score_gain"] == pytest.approx(0.2) and g["moved_deg"] == 12.0
+    assert g["alt_gap"] == 5.0  # one alternative: the gap is capped
+    model = LogisticModel(("margin",), np.zeros(1), np.ones(1), np.array([10.0]), 0.0)
+    cal = Calibration(model, None, {})
+    assert cal.overall(g) == pytest.approx(1 / (1 + np.exp(-0.5)), abs=1e-4)
+    assert cal.overall(f) is None  # no network model
+
+
+def _calibrated_copy(tmp_path, weights_path):
+    return calibrated_copy(tmp_path / "wc", weights_path)
+
+
+def test_a_calibration_round_trips_and_a_bad_one_is_one_line(tmp_path, weights):
+    from pfs_cli.weights import WeightsError, calibration_path, load_weights
+
+    p = _calibrated_copy(tmp_path, weights["a"])
+    lw = load_weights(p)
+    assert lw.calibration is not None and lw.calibration.network.features == NETWORK_FEATURES
+    cp = calibration_path(p)
+    d = json.loads(cp.read_text())
+    d["models"]["network"]["coef"][0] = 5.0  # edited: the hash no longer matches
+    cp.write_text(json.dumps(d))
+    with pytest.raises(WeightsError, match="sha256 does not match") as e:
+        load_weights(p)
+    assert "\n" not in str(e.value)
+    cp.unlink()
+    with pytest.raises(WeightsError, match="calibration named in .* is missing"):
+        load_weights(p)
+    with pytest.raises(ValueError, match="scale"):
+        Calibration.from_dict({"format": "pfs-confidence", "format_version": 1, "models": {"network": {
+            "features": ["margin"], "mean": [0], "scale": [0], "coef": [1], "intercept": 0}}}, "x")
+
+
+@pytest.fixture(scope="module")
+def weights(tmp_path_factory):
+    from pfs_cli.model import ModelConfig
+    from pfs_cli.weights import make_random_weights
+
+    d = tmp_path_factory.mktemp("w")
+    cfg = ModelConfig(resnet_width=8, image_size_px=64, view_size_px=32)
+    return {"a": make_random_weights(d / "a.pt", cfg, seed=1, name="test-a")}
+
+
+def test_folder_run_flags_and_lists_the_low_confidence_answers(tmp_path, weights, horse_path):
+    """--min-confidence: each record's low_confidence is overall < X, the list file holds exactly those, and the
+    end of the run says how many; the overall is the calibration's probability of the record's own numbers."""
+    import shutil
+
+    from pfs_cli.weights import load_weights
+
+    p = _calibrated_copy(tmp_path, weights["a"])
+    d = tmp_path / "photos"
+    d.mkdir()
+    for i in range(4):
+        shutil.copy(SAMPLES / "photos" / f"horse_{i:02d}.jpg", d)
+    out = tmp_path / "poses.jsonl"
+    recs = None
+    for threshold in ("0.5", "1"):
+        res = subprocess.run([sys.executable, "-m", "pfs_cli", "predict", str(d), str(horse_path), "--weights", str(p),
+                              "--out", str(out), "--overwrite", "--no-tta", "--no-refine", "--no-overlay", "--min-confidence", threshold],
+                             capture_output=True, text=True, timeout=600)
+        assert res.returncode == 0, res.stderr
+        recs = [json.loads(line) for line in out.read_text().splitlines()]
+        listed = (tmp_path / "poses.jsonl.low_confidence.txt").read_text().splitlines()
+        low = [r for r in recs if r["low_confidence"]]
+        assert [r["low_confidence"] for r in recs] == [r["confidence"]["overall"] < float(threshold) for r in recs]
+        assert [line.split("\t")[0] for line in listed[1:]] == [r["image"] for r in low]
+        assert f"{len(low)} of 4 answers have confidence below {float(threshold):g}" in res.stderr
+    assert all(r["low_confidence"] for r in recs)  # threshold 1: every answer is below
+    cal = load_weights(p).calibration
+    for r in recs:
+        jsonschema.validate(r, SCHEMA)
+        f = answer_features(r["confidence"], r["alternatives"], None, None)
+        assert r["confidence"]["overall"] == pytest.approx(cal.network.probability(f), abs=2e-4)
