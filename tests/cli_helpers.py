@@ -30,8 +30,7 @@ def calibrated_copy(folder, weights_path, coef: float = 4.0):
     p = d / Path(weights_path).name
     shutil.copy(weights_path, p)
     shutil.copy(manifest_path(weights_path), manifest_path(p))
-    net = LogisticModel(NETWORK_FEATURES, np.array([-6.0, 0.1, 0.5]), np.array([1.0, 0.05, 0.5]),
-                        np.array([coef, 0.0, 0.0]), 0.0)
+    net = LogisticModel(NETWORK_FEATURES, np.array([-6.0, 0.1]), np.array([1.0, 0.05]), np.array([coef, 0.0]), 0.0)
     n = len(REFINED_FEATURES)
     refined = LogisticModel(REFINED_FEATURES, np.zeros(n), np.ones(n), np.r_[10.0, np.zeros(n - 1)], 0.0)
     save_calibration(Calibration(refined, net, {"fit": "test stand-in"}), p)

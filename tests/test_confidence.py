@@ -62,16 +62,13 @@ def test_logistic_fit_recovers_a_known_model_and_is_calibrated():
 
 def test_features_of_refined_and_network_answers():
     conf = {"azimuth": 0.5, "elevation": 0.8, "inplane": 0.9}
-    alts = [{"score": 0.36}, {"score": 0.09}]
-    f = answer_features(conf, alts, None, None)
+    f = answer_features(conf, None, None)
     assert set(f) == set(NETWORK_FEATURES)
     assert f["log_bin_prob"] == pytest.approx(np.log(0.36)) and f["min_bin_prob"] == 0.5
-    assert f["alt_gap"] == pytest.approx(np.log(4.0))
     ref = {"score": 0.6, "network_score": 0.4, "log_prior": -3.0, "search": {"margin": 0.05}}
-    g = answer_features(conf, alts[:1], ref, 12.0)
+    g = answer_features(conf, ref, 12.0)
     assert set(g) == set(REFINED_FEATURES)
     assert g["margin"] == 0.05 and g["score_gain"] == pytest.approx(0.2) and g["moved_deg"] == 12.0
-    assert g["alt_gap"] == 5.0  # one alternative: the gap is capped
     model = LogisticModel(("margin",), np.zeros(1), np.ones(1), np.array([10.0]), 0.0)
     cal = Calibration(model, None, {})
     assert cal.overall(g) == pytest.approx(1 / (1 + np.exp(-0.5)), abs=1e-4)
@@ -142,5 +139,5 @@ def test_folder_run_flags_and_lists_the_low_confidence_answers(tmp_path, weights
     cal = load_weights(p).calibration
     for r in recs:
         jsonschema.validate(r, SCHEMA)
-        f = answer_features(r["confidence"], r["alternatives"], None, None)
+        f = answer_features(r["confidence"], None, None)
         assert r["confidence"]["overall"] == pytest.approx(cal.network.probability(f), abs=2e-4)

@@ -5,7 +5,7 @@ The answer's **features** (:func:`answer_features`) are what the prediction alre
 search's margin over the best answer elsewhere on the sphere (another symmetry class for a symmetric
 shape), the comparator's score of the answer and its gain over the network's own viewpoint, how far the
 answer moved from the network's viewpoint (symmetry-aware), the network's belief in its bins and in the
-answer's, and the gap between its first two alternatives. Without refinement only the network's
+answer's. Without refinement only the network's
 features exist (the ``network`` model).
 
 The **calibration** (:class:`Calibration`) is a logistic model per feature set, fitted on the validation
@@ -29,7 +29,7 @@ CALIBRATION_VERSION = 1
 HIT_THRESHOLD_DEG = 30.0  # what "right" means: rotation error below pi/6
 
 # the feature sets, in the order of each model's coefficients
-NETWORK_FEATURES = ("log_bin_prob", "min_bin_prob", "alt_gap")
+NETWORK_FEATURES = ("log_bin_prob", "min_bin_prob")
 REFINED_FEATURES = ("margin", "score", "score_gain", "moved_deg", "log_prior", *NETWORK_FEATURES)
 
 
@@ -41,16 +41,13 @@ def _f(x, default: float = 0.0) -> float:
     return v if math.isfinite(v) else default
 
 
-def answer_features(confidence: dict, alternatives: list, refinement: dict | None, moved_deg: float | None) -> dict:
+def answer_features(confidence: dict, refinement: dict | None, moved_deg: float | None) -> dict:
     """The features of one answer (names of :data:`REFINED_FEATURES`, or :data:`NETWORK_FEATURES` when
-    ``refinement`` is None). ``confidence``: the per-angle bin probabilities; ``alternatives``: the record's
-    (``score`` = product of the three); ``moved_deg``: the (symmetry-aware) rotation between the network's
-    viewpoint and the answer."""
+    ``refinement`` is None). ``confidence``: the per-angle bin probabilities; ``moved_deg``: the
+    (symmetry-aware) rotation between the network's viewpoint and the answer. (Nothing from the
+    alternatives: their number is the user's ``--top-k``.)"""
     probs = [max(_f(confidence.get(k), 1e-6), 1e-6) for k in ("azimuth", "elevation", "inplane")]
-    scores = [_f(a.get("score")) for a in alternatives[:2]] + [0.0, 0.0]
-    out = {"log_bin_prob": float(sum(math.log(p) for p in probs)), "min_bin_prob": float(min(probs)),
-           "alt_gap": float(math.log(max(scores[0], 1e-9)) - math.log(max(scores[1], 1e-9))) if scores[1] > 0 else 5.0}
-    out["alt_gap"] = min(out["alt_gap"], 5.0)
+    out = {"log_bin_prob": float(sum(math.log(p) for p in probs)), "min_bin_prob": float(min(probs))}
     if refinement is None:
         return out
     search = refinement.get("search") or {}

@@ -402,8 +402,7 @@ class Predictor:
             est = self._place(vp if q is None else q.canonical_viewpoint(vp), rec, bboxes[j], intrinsics[j], emb,
                               emb.mesh_frame[0])
             est.refinement, est.symmetry = refinement, None if q is None else record_symmetry(emb.meta["symmetry"])
-            est.confidence_features = answer_features(rec["confidence"], rec["alternatives"], refinement,
-                                                      moved_deg(dec.viewpoint(j), vp, q))
+            est.confidence_features = answer_features(rec["confidence"], refinement, moved_deg(dec.viewpoint(j), vp, q))
             est.confidence = {**rec["confidence"], "overall": self.calibration and self.calibration.overall(
                 est.confidence_features)}
             results.append(est)
