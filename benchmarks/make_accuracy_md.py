@@ -51,6 +51,33 @@ def by_elevation_table(syn_mv: dict, lmo_report: Path) -> list[str]:
     return table_lines({"novel": syn_mv, "lmo-dev": json.loads(lmo_report.read_text())})
 
 
+def confidence_lines(syn: dict, lmo: dict, syn_no_ref: dict | None, lmo_no_ref: dict | None) -> list[str]:
+    """The confidence section (issue 31): how well confidence.overall ranks and how well it is calibrated, on the
+    test sets, from the runs' own summaries (none when the runs predate it)."""
+    rows = [("novel, refined", syn["mv"].get("overall", {})), ("far novel, refined", syn.get("mv-far", {}).get("overall", {})),
+            ("lmo-dev, refined", lmo), ("novel, --no-refine", (syn_no_ref or {}).get("overall", {})),
+            ("lmo-dev, --no-refine", lmo_no_ref or {})]
+    rows = [(n, r) for n, r in rows if r.get("confidence_n")]
+    if not rows:
+        return []
+    L = ["## Confidence (`confidence.overall`)", "",
+         "Each answer's calibrated probability that its rotation error is below 30 deg (docs/OUTPUT.md), fitted on "
+         "the validation sets only (`python benchmarks/fit_confidence.py VALSET_W/report.json VALSET_W2/report.json "
+         "--write`, benchmarks/trials.md session 20) and reported here on the test sets once. AUROC: hits against "
+         "misses; ECE: expected calibration error over 10 bins; accuracy of the most confident 50% and 80%.", "",
+         "| run | n | Acc_pi/6 (%) | mean confidence | AUROC | ECE | Acc of top 50% | Acc of top 80% |",
+         "|---|---|---|---|---|---|---|---|"]
+    for name, r in rows:
+        cov = r.get("acc_pi6_at_coverage") or {}
+        L.append(f"| {name} | {r['confidence_n']} | {f(r.get('acc_pi6'))} | {f(r.get('mean_confidence'), 3)} | "
+                 f"{f(r.get('confidence_auroc'), 3)} | {f(r.get('ece'), 3)} | {f(cov.get('50'))} | {f(cov.get('80'))} |")
+    per = [(o, v) for o, v in (lmo.get("per_object") or {}).items() if v.get("confidence_auroc") is not None]
+    if per:
+        L += ["", "lmo-dev per object (refined): " + "; ".join(
+            f"{o} {NAMES.get(o, '')}: AUROC {f(v['confidence_auroc'], 3)}, ECE {f(v.get('ece'), 3)}" for o, v in per) + "."]
+    return L + [""]
+
+
 def _weights_pair(report: dict) -> tuple:
     """(network sha256, refinement comparator sha256) of an eval report; a predict record has no comparator
     field, so its second item is None."""
@@ -262,6 +289,8 @@ def main(out_dir: str, earlier: str | None = None) -> None:
           "`pfs predict samples/photos/horse_NN.jpg samples/horse.obj --bbox <ground-truth box>` with the default "
           "weights, rotation error against the ground truth in the photo's JSON:", "",
           "| photo | predicted (az, el, ip) | ground truth | error (deg) |", "|---|---|---|---|"]
+    k = L.index("## The shipped samples")
+    L[k:k] = confidence_lines(syn, lmo, syn.get("mv-no-refine"), lmo_no_ref)
     sys.path.insert(0, str(ROOT))
     import numpy as np
 

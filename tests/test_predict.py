@@ -205,6 +205,13 @@ def test_the_shipped_default_weights_predict_without_weights_option(horse_path):
     rec = json.loads(res.stdout)
     jsonschema.validate(rec, SCHEMA)
     assert rec["weights"] == {"name": DEFAULT_WEIGHTS_NAME, "sha256": manifest["sha256"], "kind": "trained"}
+    # the shipped calibration gives every answer one confidence: here the network model's, of the record's numbers
+    from pfs_cli.predict.confidence import answer_features
+    from pfs_cli.weights import load_calibration
+
+    cal = load_calibration(manifest, resolve_weights(None))
+    assert 0.0 < rec["confidence"]["overall"] < 1.0
+    assert rec["confidence"]["overall"] == pytest.approx(cal.network.probability(answer_features(rec["confidence"], None, None)), abs=2e-4)
     R, R_gt = (viewpoint_to_rotation(Viewpoint.from_dict(v)) for v in (rec["viewpoint"], gt["viewpoint"]))
     err = np.degrees(np.arccos(np.clip((np.trace(R.T @ R_gt) - 1) / 2, -1, 1)))
     assert err < 30, err

@@ -44,6 +44,11 @@ def verify(
         entry = loaded.manifest["refine_comparator"]
         typer.echo(f"ok: {loaded.path.parent / entry['file']} refinement comparator sha256={entry['sha256']} "
                    f"parameters={count_parameters(loaded.comparator)} (hash checked, strict load)")
+    if loaded.calibration is not None:
+        entry = loaded.manifest["confidence"]
+        models = ", ".join(k for k in ("refined", "network") if getattr(loaded.calibration, k) is not None)
+        typer.echo(f"ok: {loaded.path.parent / entry['file']} confidence calibration sha256={entry['sha256']} "
+                   f"models={models} (hash checked, validated)")
 
 
 @app.command()
