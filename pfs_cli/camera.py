@@ -171,6 +171,17 @@ def network_crop_box(bbox_xywh, crop_context: float) -> tuple[float, float, floa
     return square_box(bbox_xywh, crop_context)
 
 
+def box_iou(a_xywh, b_xywh) -> float:
+    """Intersection over union of two boxes (x, y, w, h); 0 when the union is empty."""
+    ax, ay, aw, ah = (float(v) for v in a_xywh)
+    bx, by, bw, bh = (float(v) for v in b_xywh)
+    iw = max(0.0, min(ax + aw, bx + bw) - max(ax, bx))
+    ih = max(0.0, min(ay + ah, by + bh) - max(ay, by))
+    inter = iw * ih
+    union = aw * ah + bw * bh - inter
+    return inter / union if union > 0 else 0.0
+
+
 def bbox_center(bbox_xywh) -> np.ndarray:
     x, y, w, h = (float(v) for v in bbox_xywh)
     return np.array([x + w / 2.0, y + h / 2.0])

@@ -46,8 +46,9 @@ def test_estimate_gives_the_cli_record_and_a_pose_near_the_truth(tmp_path):
     err = geodesic_error_deg(viewpoint_to_rotation(Viewpoint.from_dict(rec["viewpoint"])),
                                 viewpoint_to_rotation(Viewpoint.from_dict(truth)))
     assert err < 30.0, (rec["viewpoint"], truth)
-    # a PIL image and a reused shape give the same answer; no box means the whole image
+    # a PIL image and a reused shape give the same answer; no box and detection off means the whole image
     again = est.estimate(Image.open(PHOTO), shape, bbox=BOX)
     np.testing.assert_allclose(again["R_obj2cam"], rec["R_obj2cam"], atol=1e-9)
+    est.detect = "off"  # (with it on, the default, the object is found: tests/test_localise.py)
     whole = est.estimate(PHOTO, shape)
     assert whole["bbox_source"] == "full-image" and whole["bbox"] == [0.0, 0.0, 640.0, 480.0]

@@ -34,7 +34,11 @@ def predict_cmd(
     images: Annotated[Path, typer.Argument(metavar="IMAGE_OR_DIR", help="A photo, or a folder of photos.")],
     shape: Annotated[Path, typer.Argument(metavar="MESH_OR_EMBEDDING", help="The object's mesh, or an .npz from `pfs embed-shape`.")],
     bbox: Annotated[Optional[str], typer.Option(help="Object box x,y,w,h in pixels, or a JSON/CSV file of boxes per image. "
-                                                "Default: the alpha box of an RGBA image, else the whole image.")] = None,
+                                                "Default: the alpha box of an RGBA image, else the object is found "
+                                                "in the photo from its mesh.")] = None,
+    detect: Annotated[Optional[bool], typer.Option("--detect/--no-detect", help="Find the object from its mesh even in an "
+                                                   "RGBA image / never (--no-detect: the whole image is the crop). "
+                                                   "Default: when there is neither --bbox nor an alpha.")] = None,
     weights: WeightsOpt = None,
     top_k: Annotated[int, typer.Option("--top-k", help="Number of alternative viewpoints to report.")] = 3,
     overlay_dir: Annotated[Optional[Path], typer.Option("--overlay-dir", help="Write <image>_overlay.png here for each image "
@@ -83,6 +87,8 @@ def predict_cmd(
         raise PfsError(f"--top-k {top_k}: must be at least 1")
     if batch_size < 1:
         raise PfsError(f"--batch-size {batch_size}: must be at least 1")
+    if detect and bbox is not None:
+        raise PfsError("--detect and --bbox: give one (a given box always wins)")
     # outputs are checked before any work, and nothing is written until a record exists
     if out is not None:
         check_output_file(out, "--out")
@@ -104,7 +110,7 @@ def predict_cmd(
     sym_mode = symmetry_option(symmetry)
     emb = load_embedding(shape) if is_embedding_path(shape) else None  # a bad file is refused before the weights load
     estimator = PoseEstimator(weights, tta=tta, tta_passes=tta_passes, refine=refine, bf16=bf16, batch_size=batch_size,
-                              symmetry=sym_mode)
+                              symmetry=sym_mode, detect="auto" if detect is None else "on" if detect else "off")
     warn_if_untrained(estimator.predictor)
     opened = estimator.open_shape(shape, up=up, embedding=emb)
     check_resumable(out, previous, opened.mesh_sha256, estimator.weights_id)
@@ -176,6 +182,7 @@ def predict_cmd(
                       + (f"; records in {out}" if out is not None and (records or previous) else ""))
     if min_confidence is not None:
         report_low_confidence(previous + records, min_confidence, None if single else out, console)
+    report_not_found(records, single, console)
     for f, why in failures:
         print(f"failed: {why}" if str(f) in why else f"failed: {f}: {why}", file=sys.stderr)
     if failures:
@@ -208,6 +215,18 @@ def report_low_confidence(records: list[dict], threshold: float, out: Path | Non
     if out is None:
         for r in low[:50]:
             console.print(f"  low confidence {float(r['confidence']['overall']):.2f}: {r['image']}")
+
+
+def report_not_found(records: list[dict], single: bool, console) -> None:
+    """The photos whose object was not found (``"found": false``), one line each, on stderr."""
+    lost = [r for r in records if r.get("found") is False]
+    if not lost:
+        return
+    if not single:
+        console.print(f"{len(lost)} of {len(records)} photos: the object was not found (their poses are of the best "
+                      "candidate box; pass --bbox):")
+    for r in lost:
+        print(f"not found: {r['image']}: {r['localisation']['reason']}", file=sys.stderr)
 
 
 def list_images(path: Path):

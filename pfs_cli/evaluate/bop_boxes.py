@@ -12,19 +12,10 @@ from collections import defaultdict
 from dataclasses import replace
 from pathlib import Path
 
+from ..camera import box_iou
 from .bop_format import BopError, BopInstance, parse_box, read_json
 
 DETECTION_MATCH_IOU = 0.1  # a box from a file is given to the GT instance it overlaps most, if IoU >= this
-
-
-def _iou(a, b) -> float:
-    ax, ay, aw, ah = a
-    bx, by, bw, bh = b
-    iw = max(0.0, min(ax + aw, bx + bw) - max(ax, bx))
-    ih = max(0.0, min(ay + ah, by + bh) - max(ay, by))
-    inter = iw * ih
-    union = aw * ah + bw * bh - inter
-    return inter / union if union > 0 else 0.0
 
 
 def read_box_file(path: str | os.PathLike) -> list[dict]:
@@ -78,7 +69,7 @@ def assign_file_boxes(instances: list[BopInstance], boxes: list[dict]) -> list[B
         best, best_iou = None, DETECTION_MATCH_IOU
         for i in cands:
             ref = instances[i].bbox_visib or instances[i].bbox_obj
-            iou = _iou(b["bbox"], ref) if ref is not None else (1.0 if len(cands) == 1 else 0.0)
+            iou = box_iou(b["bbox"], ref) if ref is not None else (1.0 if len(cands) == 1 else 0.0)
             if iou >= best_iou:
                 best, best_iou = i, iou
         if best is not None:

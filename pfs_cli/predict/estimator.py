@@ -8,7 +8,8 @@
 
 A record is the ``pfs-pose/1`` JSON object that ``pfs predict`` writes (docs/OUTPUT.md); the CLI
 is built on this class. Images are paths or PIL images; boxes are ``(x, y, w, h)`` in pixels.
-Box choice, when none is given: the opaque part of an RGBA image, else the whole image.
+Box choice, when none is given: the opaque part of an RGBA image, else the object is found in the photo from
+its mesh (:mod:`pfs_cli.predict.localise`; ``detect="off"``: the whole image).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from pathlib import Path
 
 from ..errors import PfsError
 
-BoxSource = str  # "given" | "alpha" | "full-image" | "file:<name>"
+BoxSource = str  # "given" | "alpha" | "detected" | "full-image" | "file:<name>"
 
 
 @dataclass
@@ -53,6 +54,7 @@ class ImageInput:
     bbox_source: BoxSource
     intrinsics: object | None = None  # camera.Intrinsics, or None (allocentric record)
     load_ms: float = 0.0
+    localisation: object | None = None  # pfs_cli.predict.localise.Localisation when the box was found ("detected")
 
 
 def choose_box(img, bbox_xywh=None, source: BoxSource = "given") -> tuple[tuple, BoxSource]:
@@ -103,7 +105,7 @@ class PoseEstimator:
     """
 
     def __init__(self, weights: str | None = None, *, tta: bool = True, tta_passes: int = 8, refine: bool = True,
-                 bf16: bool = False, batch_size: int = 32, device: str = "cpu", symmetry="auto"):
+                 bf16: bool = False, batch_size: int = 32, device: str = "cpu", symmetry="auto", detect: str = "auto"):
         from ..model.decode import TTA_PASS_COUNTS
         from .predictor import Predictor
 
@@ -117,6 +119,12 @@ class PoseEstimator:
         self.symmetry = symmetry if isinstance(symmetry, Symmetries) else parse_mode(symmetry)
         self.predictor = Predictor(weights, device=device, bf16=bf16, batch_size=batch_size,
                                    tta=tta_passes if tta else False, refine=refine)
+        from .localise import DETECT_MODES
+
+        if detect not in DETECT_MODES:
+            raise PfsError(f"detect={detect!r}: use one of {', '.join(DETECT_MODES)}")
+        # find the object when no box is given (pfs_cli.predict.localise): "auto" (no box and no alpha), "on", "off"
+        self.detect = detect
 
     @property
     def weights_id(self) -> dict:
@@ -187,6 +195,9 @@ class PoseEstimator:
         if top_k < 1:
             raise PfsError(f"--top-k {top_k}: must be at least 1")
         self.embed(shape)
+        from .localise import add_to_record, localise_inputs
+
+        localise_inputs(self, inputs, shape, self.detect)
         p = self.predictor
         t_net = time.perf_counter()
         ests = p.predict([x.image for x in inputs], [x.bbox_xywh for x in inputs], shape.embedding,
@@ -199,6 +210,7 @@ class PoseEstimator:
                               intrinsics_source="given" if x.intrinsics is not None else None, up=shape.up,
                               timing_ms={"load": x.load_ms, "network_and_placement": net_ms,
                                          "embed_shape_once": shape.embed_ms})
+            add_to_record(rec, x.localisation)
             problem = None
             if overlay_dir is not None:
                 path = Path(overlay_dir) / f"{Path(x.name).stem}_overlay.png"
@@ -237,5 +249,10 @@ class PoseEstimator:
         else:
             intr = assumed_intrinsics(x.image.width, x.image.height)
             R, t = place_in_box(mesh, est.R_norm2cam, est.bbox, intr, r)
-        save_image_atomic(add_caption(draw_overlay(x.image, mesh, R, t, intr, r), *confidence_caption(est.confidence)),
+        photo = x.image
+        if x.localisation is not None:  # the detected box, drawn under the mesh
+            from .localise import draw_box
+
+            photo = draw_box(photo, x.bbox_xywh, (255, 200, 0) if x.localisation.found else (255, 60, 60))
+        save_image_atomic(add_caption(draw_overlay(photo, mesh, R, t, intr, r), *confidence_caption(est.confidence)),
                           path)

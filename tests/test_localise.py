@@ -1,0 +1,115 @@
+"""Finding the object from its mesh (pfs_cli.predict.localise): a rendered object placed small in a photo is
+found (box IoU with the truth), a photo without it is reported "not found", the pooled bank is exact, the
+record is schema-valid with ``bbox_source`` "detected", and the CLI's box options behave (exit codes)."""
+
+import json
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+import torch
+from cli_helpers import pfs
+from conftest import SAMPLES
+
+from pfs_cli.camera import Intrinsics, allocentric_to_egocentric, box_iou, mask_to_bbox, ray_direction, translation_on_ray
+from pfs_cli.pose import Viewpoint, viewpoint_to_rotation
+from pfs_cli.predict.localise import Localiser, LocaliseConfig, bank_for_localising, clip_box
+
+ROOT = Path(__file__).resolve().parent.parent
+SCHEMA = json.loads((ROOT / "docs" / "pose.schema.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def estimator():
+    from pfs_cli import PoseEstimator
+
+    return PoseEstimator(tta=False, refine=False)
+
+
+@pytest.fixture(scope="module")
+def horse_shape(estimator, one_torch_thread):
+    return estimator.shape(SAMPLES / "horse.obj")
+
+
+def _photo_with_horse(mesh, renderer, center_px, depth_radii, vp, seed=0, size=(640, 480)):
+    """The horse rendered in colour at a pixel and depth over smooth noise: (PIL image, its true box)."""
+    from PIL import Image
+
+    from pfs_cli.data.backgrounds import value_noise
+
+    w, h = size
+    intr = Intrinsics.from_fov(w, h, 45.0)
+    ray = ray_direction(center_px, intr.K)
+    R = allocentric_to_egocentric(viewpoint_to_rotation(vp), ray)
+    res = renderer.render(mesh, R, translation_on_ray(ray, depth_radii), intr, style="color")
+    rng = np.random.default_rng(seed)
+    bg = (np.stack([value_noise(rng, h, w) for _ in range(3)], -1) * 255).astype(np.uint8)
+    img = np.where(res.mask[..., None], res.color, bg)
+    return Image.fromarray(img), mask_to_bbox(res.mask)
+
+
+def test_clip_box_keeps_boxes_inside_the_image():
+    assert clip_box((-10, -5, 50, 40), 100, 80) == (0.0, 0.0, 40.0, 35.0)
+    assert clip_box((90, 70, 50, 40), 100, 80) == (90.0, 70.0, 10.0, 10.0)
+    x, y, w, h = clip_box((200, 200, 10, 10), 100, 80)  # outside: a sliver at the border, still a valid box
+    assert w >= 2 and h >= 2 and x + w <= 100 and y + h <= 80
+
+
+def test_thepooled_bank_is_the_pooled_features_renormalised(estimator):
+    loc = Localiser(estimator.predictor.refiner, LocaliseConfig(propose_cells=2))
+    g = loc.grid
+    rng = np.random.default_rng(0)
+    maps = torch.from_numpy(rng.normal(size=(5, 8, g, g)).astype(np.float32))  # 5 templates, 8 channels
+    feats = torch.nn.functional.normalize(maps.flatten(1), dim=1)  # as the bank holds them
+    pooled = loc.pooled_bank(feats.T.contiguous()).T
+    want = torch.nn.functional.normalize(torch.nn.functional.adaptive_avg_pool2d(maps, 2).flatten(1), dim=1)
+    assert torch.allclose(pooled, want, atol=1e-5)
+
+
+def test_a_small_object_is_found_and_its_box_recovered(estimator, horse_shape, renderer):
+    """The horse about 110 px wide in a 640x480 photo, off-centre, seen from the side: the found box overlaps the
+    truth (harder views miss more often: benchmarks/accuracy.md, "Finding the object")."""
+    img, truth = _photo_with_horse(horse_shape.mesh, renderer, (430.0, 300.0), 9.0, Viewpoint(90.0, 10.0, 0.0), seed=1)
+    bank = bank_for_localising(estimator.predictor, horse_shape.embedding, horse_shape.mesh)
+    r = Localiser(estimator.predictor.refiner).locate(img, bank, horse_shape.mesh)
+    assert max(truth[2], truth[3]) < 160  # the object covers a small part of the frame
+    assert box_iou(r.bbox_xywh, truth) >= 0.5, (r.bbox_xywh, truth, r.score)
+    assert r.found and r.reason is None
+    assert r.candidates[0]["bbox"] == [round(v, 1) for v in r.bbox_xywh]
+
+
+def test_a_photo_without_the_object_is_not_found(estimator, horse_shape):
+    from PIL import Image
+
+    bank = bank_for_localising(estimator.predictor, horse_shape.embedding, horse_shape.mesh)
+    r = Localiser(estimator.predictor.refiner).locate(Image.new("RGB", (320, 240), (128, 128, 128)), bank,
+                                                      horse_shape.mesh)
+    assert not r.found and r.reason
+    assert r.bbox_xywh is not None  # the best candidate is still reported
+
+
+def test_predict_without_a_box_detects_and_the_record_is_schema_valid(estimator, horse_shape, renderer, tmp_path):
+    img, truth = _photo_with_horse(horse_shape.mesh, renderer, (150.0, 330.0), 10.0, Viewpoint(120.0, 15.0, 0.0), seed=1)
+    rec = estimator.estimate(img, horse_shape, overlay=tmp_path)
+    jsonschema.validate(rec, SCHEMA)
+    assert rec["bbox_source"] == "detected" and rec["found"] is True
+    assert box_iou(rec["bbox"], truth) >= 0.5
+    assert rec["localisation"]["method"] == "pfs-localise/1" and rec["timing_ms"]["localise"] > 0
+    assert Path(rec["overlay"]).is_file()
+    # a given box wins, and the whole image is the crop with detection off
+    given = estimator.estimate(img, horse_shape, bbox=truth)
+    assert given["bbox_source"] == "given" and "found" not in given
+    estimator.detect = "off"
+    try:
+        whole = estimator.estimate(img, horse_shape)
+    finally:
+        estimator.detect = "auto"
+    assert whole["bbox_source"] == "full-image" and whole["bbox"] == [0.0, 0.0, 640.0, 480.0]
+
+
+def test_cli_detect_and_bbox_together_is_one_error_line(tmp_path):
+    res = pfs("predict", SAMPLES / "photos" / "horse_00.jpg", SAMPLES / "horse.obj", "--detect", "--bbox", "1,2,30,40",
+              ok=False)
+    assert res.returncode == 1
+    assert res.stderr.strip().startswith("error:") and "--detect" in res.stderr and "Traceback" not in res.stderr
