@@ -33,7 +33,8 @@ def eval_bop_cmd(
     split: Annotated[str, typer.Option(help="Split folder inside the dataset.")] = "test",
     objects: Annotated[Optional[str], typer.Option(help="Object ids, comma-separated (default: all with models).")] = None,
     min_visib: Annotated[float, typer.Option("--min-visib", help="Keep instances with visib_fract at least this.")] = 0.8,
-    box: Annotated[str, typer.Option(help="Boxes: gt_visib (the paper's protocol), gt_obj, or a JSON file of boxes.")] = "gt_visib",
+    box: Annotated[str, typer.Option(help="Boxes: gt_visib (the paper's protocol), gt_obj, a JSON file of boxes, "
+                                     "or detect (found from the mesh; adds box_recall_iou50 and median_box_iou).")] = "gt_visib",
     weights: WeightsOpt = None,
     baseline_weights: Annotated[Optional[str], typer.Option("--baseline-weights", help="Also evaluate these weights "
                                                             "(e.g. the shape-less Baseline) on the same instances.")] = None,
@@ -91,6 +92,8 @@ def eval_bop_cmd(
     else:
         console.print(f"{summary['n_instances']} instances: Acc_pi/6 {pct(summary['acc_pi6'])}, "
                       f"MedErr {num(summary['median_err_deg'])} deg, ADD(-S)-0.1d {pct(summary['add_01d'])}"
+                      + (f"; box recall@0.5 {pct(summary['box_recall_iou50'])}, median box IoU "
+                         f"{summary['median_box_iou']:.2f}" if summary.get("box_recall_iou50") is not None else "")
                       + (f"; report in {out}/" if out else ""))
 
 

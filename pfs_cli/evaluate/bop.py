@@ -23,6 +23,7 @@ import numpy as np
 
 from . import metrics as ev
 from .confidence import confidence_metrics, write_confidence_figures
+from .bop_detect import DETECT_BOX, add_box_metrics, record_fields, timed_locate
 from .bop_format import BopError, BopInstance, BopObject, load_bop_dataset, load_model_points
 from .runner import Method, Sample, run
 
@@ -147,7 +148,7 @@ def _embed_all(methods: list[Method], meshes: dict, wanted: dict, progress) -> N
         m.embeddings = {o: cache[(id(m.predictor), o)] for o in wanted[m.name]}
 
 
-def _photo_batches(insts: list[BopInstance], images_per_batch: int, timing: dict):
+def _photo_batches(insts: list[BopInstance], images_per_batch: int, timing: dict, boxes: dict | None = None):
     """The instances as runner samples (key: the instance's index; truth: the instance), ``images_per_batch``
     photos at a time, each photo read once; the reading time is added to ``timing['read_images_s']``."""
     from ..camera import Intrinsics
@@ -168,7 +169,8 @@ def _photo_batches(insts: list[BopInstance], images_per_batch: int, timing: dict
                 raise BopError(str(e)) from None
             for k in by_image[p]:
                 i = insts[k]
-                batch.append(Sample(k, im, i.bbox_xywh, i, i.obj_id, Intrinsics.from_K(i.K, im.width, im.height)))
+                box = i.bbox_xywh if not boxes or boxes.get(k) is None else boxes[k]  # --box detect: the found box
+                batch.append(Sample(k, im, box, i, i.obj_id, Intrinsics.from_K(i.K, im.width, im.height)))
         timing["read_images_s"] += time.perf_counter() - t0
         yield batch
 
@@ -255,7 +257,9 @@ def run_bop_eval(
         sym_mode, sym_label = read_symmetry_file(symmetry, per_object=True), f"file:{symmetry}"
     else:
         sym_mode, sym_label = symmetry, symmetry if isinstance(symmetry, str) else "given"
-    ds = load_bop_dataset(dataset_dir, split=split, objects=objects, min_visib=min_visib, box=box)
+    detect = str(box) == DETECT_BOX  # boxes found from the mesh (pfs_cli.evaluate.bop_detect), scored against gt_visib
+    ds = load_bop_dataset(dataset_dir, split=split, objects=objects, min_visib=min_visib,
+                          box="gt_visib" if detect else box)
     insts = ds.instances
     timing["read_dataset_s"] = time.perf_counter() - t_start
 
@@ -295,19 +299,29 @@ def run_bop_eval(
     gt_vp = [_gt_viewpoint(meshes[i.obj_id], i) for i in insts]
     metrics_s = time.perf_counter() - t0
 
+    found = {}
+    if detect:
+        found = timed_locate(insts, predictor, methods[0].embeddings, meshes, timing,
+                             (lambda done, total: progress("localise", done, total)) if progress else None)
+
     def score(sample: Sample, est, shape_obj_id) -> dict:
         inst = sample.truth
-        return _score(inst, ds.objects[inst.obj_id], points[inst.obj_id], est, sample.intrinsics, gt_vp[sample.key],
-                      ds.root, shape_obj_id)
+        rec = _score(inst, ds.objects[inst.obj_id], points[inst.obj_id], est, sample.intrinsics, gt_vp[sample.key],
+                     ds.root, shape_obj_id)
+        return {**rec, "localisation": record_fields(found[sample.key])} if detect else rec
 
     timing["read_images_s"] = 0.0
-    res = run(methods, _photo_batches(insts, images_per_batch, timing), score, top_k=1,
+    boxes = {k: f[0].bbox_xywh for k, f in found.items()}
+    res = run(methods, _photo_batches(insts, images_per_batch, timing, boxes), score, top_k=1,
               progress=(lambda done: progress("predict", done, len(insts))) if progress else None)
     timing["predict_s"] = res.predict_seconds
 
     t0 = time.perf_counter()
     records = {m.name: [res.records[m.name][k] for k in range(len(insts))] for m in methods}
     method_summaries = {m.name: _summaries(records[m.name], ds.objects, ds.eval_obj_ids, detected) for m in methods}
+    if detect:
+        for m in methods:
+            add_box_metrics(method_summaries[m.name], records[m.name], ds.eval_obj_ids)
     timing["metrics_s"] = metrics_s + res.score_seconds + time.perf_counter() - t0
 
     t_sources = sorted({r["pred"]["t_source"] for r in records[method_name] if r["pred"]["t_source"]})
@@ -323,7 +337,7 @@ def run_bop_eval(
         "refine": predictor.refine,
         "crop_context": predictor.config.crop_context,
         "filter": {"objects": ds.eval_obj_ids, "min_visib": ds.min_visib},
-        "box_source": ds.box_source,
+        "box_source": "detect (pfs-localise/1; IoU against gt_visib)" if detect else ds.box_source,
         "symmetry": sym_label,
         "frame": "egocentric R_obj2cam of the model file's frame (OpenCV camera); t in model units (mm)",
         "translation_source": ", ".join(t_sources) if t_sources else DEFAULT_T_SOURCE,
