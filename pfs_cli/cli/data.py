@@ -159,3 +159,26 @@ def data_build_testset_cmd(
                                    view_elevations_deg=parse_elevations(view_elevations),
                                    distance_radii=parse_distance(distance))
     stderr_console().print(f"test set: {info.get('n_samples')} samples of {info.get('n_meshes')} meshes in {out}")
+
+
+@data_app.command("build-findset")
+@boundary
+def data_build_findset_cmd(
+    manifests: Annotated[list[Path], typer.Argument(help="Corpus manifests (JSON).")],
+    ids: Annotated[Path, typer.Option("--ids", help="The fixed list of mesh ids (benchmarks/sets/find-*.ids).")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="The set's folder (a BOP dataset).")],
+    photos_per_mesh: Annotated[int, typer.Option("--photos-per-mesh", help="Photos with each mesh as the target.")] = 2,
+    seed: Annotated[int, typer.Option(help="Seed of the placements, viewpoints, clutter and backgrounds.")] = 28,
+):
+    """Render the "find the object" set: held-out meshes 40-200 px in 640x480 photos, with clutter (BOP format;
+    score it with `pfs eval bop OUT --box detect`)."""
+    from ..data.findset import build_findset
+    from ..io import check_output_dir
+
+    if photos_per_mesh < 1:
+        from ..errors import PfsError
+
+        raise PfsError(f"--photos-per-mesh {photos_per_mesh}: must be at least 1")
+    check_output_dir(out, "--out")
+    info = build_findset([str(m) for m in manifests], ids, out, photos_per_mesh=photos_per_mesh, seed=seed)
+    stderr_console().print(f"find set: {info['photos']} photos of {info['meshes']} meshes in {out}")

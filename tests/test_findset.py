@@ -1,0 +1,67 @@
+"""The "find the object" set (pfs_cli.data.findset, `pfs data build-findset`) and `pfs eval bop --box detect`:
+the set is a valid BOP dataset whose ground truth reprojects onto the target, and the box metrics are right."""
+
+import json
+
+import numpy as np
+import pytest
+from bop_fixture import asymmetric_mesh, symmetric_mesh
+from cli_helpers import pfs
+
+from pfs_cli.camera import Intrinsics, box_iou, mask_to_bbox
+from pfs_cli.data.corpora import Manifest, MeshEntry, write_manifest
+from pfs_cli.evaluate.bop_detect import add_box_metrics, box_metrics
+
+
+@pytest.fixture(scope="module")
+def findset(tmp_path_factory):
+    d = tmp_path_factory.mktemp("find")
+    entries = []
+    for name, tm in (("asym", asymmetric_mesh()), ("sym", symmetric_mesh())):
+        path = d / f"{name}.ply"
+        tm.export(path)
+        entries.append(MeshEntry(f"test-{name}", "test", "made here", str(path), "z", "CC0", "shapes", "novel"))
+    write_manifest(Manifest("test", entries), d / "m.json")
+    (d / "ids").write_text("# two meshes\ntest-asym\ntest-sym\n")
+    out = d / "set"
+    res = pfs("data", "build-findset", d / "m.json", "--ids", d / "ids", "--out", out, "--photos-per-mesh", "2")
+    assert "4 photos of 2 meshes" in res.stderr
+    return out
+
+
+def test_the_set_is_a_bop_dataset_with_small_targets_and_their_true_poses(findset):
+    from pfs_cli.evaluate.bop_format import load_bop_dataset
+    from pfs_cli.mesh import load_mesh
+    from pfs_cli.render import Renderer
+
+    ds = load_bop_dataset(findset, split="test", min_visib=0.0, box="gt_visib")
+    assert len(ds.instances) == 4 and sorted({i.obj_id for i in ds.instances}) == [1, 2]
+    info = json.loads((findset / "test" / "000001" / "scene_gt_info.json").read_text())
+    with Renderer() as r:
+        for inst in ds.instances:
+            box = info[str(inst.im_id)][0]["bbox_obj"]
+            assert 40 <= max(box[2:]) <= 200 and min(box[2:]) >= 16  # the object covers a small part of 640x480
+            mesh = load_mesh(ds.objects[inst.obj_id].model_path, up="z")  # as the evaluation loads it
+            R_n, t_file = mesh.pose_to_norm_file_units(inst.R_orig2cam, inst.t_orig2cam)
+            res = r.render(mesh, R_n, t_file * mesh.scale, Intrinsics.from_K(inst.K, 640, 480), depth_only=True)
+            assert box_iou(mask_to_bbox(res.mask), box) > 0.9  # the ground truth puts the model where the photo has it
+
+
+def test_box_metrics_overall_and_per_object():
+    recs = [{"obj_id": o, "localisation": {"iou_visib": v, "found": f, "seconds": 1.0}}
+            for o, v, f in ((1, 0.8, True), (1, 0.4, False), (2, 0.55, True), (2, 0.1, True))]
+    summary = {"per_object": {"1": {}, "2": {}}}
+    add_box_metrics(summary, recs, [1, 2])
+    assert summary["box_recall_iou50"] == 50.0 and summary["median_box_iou"] == pytest.approx(0.475)
+    assert summary["found_pct"] == 75.0
+    assert summary["per_object"]["1"]["box_recall_iou50"] == 50.0
+    assert summary["per_object"]["2"]["median_box_iou"] == pytest.approx(np.median([0.55, 0.1]))
+    assert box_metrics([]) == {}
+
+
+@pytest.mark.slow
+def test_eval_bop_box_detect_reports_box_recall(findset, tmp_path):
+    res = pfs("eval", "bop", findset, "--box", "detect", "--min-visib", "0", "--no-tta", "--json")
+    s = json.loads(res.stdout)
+    assert s["box_source"].startswith("detect") and 0.0 <= s["box_recall_iou50"] <= 100.0
+    assert 0.0 <= s["median_box_iou"] <= 1.0 and "box_recall_iou50" in s["per_object"]["1"]
