@@ -77,6 +77,9 @@ def test_a_small_object_is_found_and_its_box_recovered(estimator, horse_shape, r
     assert box_iou(r.bbox_xywh, truth) >= 0.5, (r.bbox_xywh, truth, r.score)
     assert r.found and r.reason is None
     assert r.candidates[0]["bbox"] == [round(v, 1) for v in r.bbox_xywh]
+    # a bigger photo is searched at 640 px (bounded time and memory), its box scaled back
+    big = Localiser(estimator.predictor.refiner).locate(img.resize((1280, 960)), bank, horse_shape.mesh)
+    assert box_iou(big.bbox_xywh, [2 * v for v in truth]) >= 0.5 and big.bbox_xywh[0] + big.bbox_xywh[2] <= 1280
 
 
 def test_a_photo_without_the_object_is_not_found(estimator, horse_shape):

@@ -40,6 +40,7 @@ LOCALISER_ID = "pfs-localise/1"
 @dataclass(frozen=True)
 class LocaliseConfig:
     min_object_px: float = 40.0  # the smallest object box side (longer side, px) searched
+    max_photo_px: int = 640  # a bigger photo is searched at this longer side (bounded time and memory), boxes scaled back
     scale_step: float = 2 ** 0.5  # ratio between consecutive proposal scales
     propose_cells: int = 4  # a proposal window is this many feature-map cells (stride 32) a side: 2 (the bank
     # pooled to 2x2, the photo scaled 4x less: 4x cheaper) or the scorer's grid (4: as an exact crop sees it)
@@ -210,10 +211,27 @@ class Localiser:
 
     def locate(self, image, bank, mesh) -> Localisation:
         """Find the object of ``bank`` (a :class:`pfs_cli.embedding.TemplateBank` of ``mesh``, a loaded Mesh, or
-        None: no silhouettes, so no template left out and square boxes) in a PIL image."""
+        None: no silhouettes, so no template left out and square boxes) in a PIL image. A photo whose longer side
+        is above ``max_photo_px`` is searched at that size, and the boxes are scaled back to the photo."""
+        t0 = time.perf_counter()
+        k = self.cfg.max_photo_px / max(image.width, image.height)
+        if k >= 1:
+            return self._locate(image, bank, mesh, t0)
+        from PIL import Image
+
+        small = image.convert("RGB").resize((max(1, round(image.width * k)), max(1, round(image.height * k))),
+                                            Image.BILINEAR, reducing_gap=2.0)
+        r = self._locate(small, bank, mesh, t0)
+        up = lambda b: None if b is None else clip_box([v / k for v in b], image.width, image.height)  # noqa: E731
+        r.bbox_xywh = up(r.bbox_xywh)
+        r.region_xywh = None if r.region_xywh is None else tuple(v / k for v in r.region_xywh)
+        r.candidates = [{**c, "bbox": [round(v, 1) for v in up(c["bbox"])]} for c in r.candidates]
+        r.seconds = time.perf_counter() - t0
+        return r
+
+    def _locate(self, image, bank, mesh, t0) -> Localisation:
         import torch
 
-        t0 = time.perf_counter()
         cfg = self.cfg
         feats = np.asarray(bank.features, dtype=np.float32)
         sil = self.silhouettes(bank, mesh)
