@@ -77,7 +77,12 @@ def test_a_small_object_is_found_and_its_box_recovered(estimator, horse_shape, r
     assert box_iou(r.bbox_xywh, truth) >= 0.5, (r.bbox_xywh, truth, r.score)
     assert r.found and r.reason is None
     assert r.candidates[0]["bbox"] == [round(v, 1) for v in r.bbox_xywh]
-    # a bigger photo is searched at 640 px (bounded time and memory), its box scaled back
+
+
+@pytest.mark.slow
+def test_a_bigger_photo_is_searched_at_640_px_and_its_box_scaled_back(estimator, horse_shape, renderer):
+    img, truth = _photo_with_horse(horse_shape.mesh, renderer, (430.0, 300.0), 9.0, Viewpoint(90.0, 10.0, 0.0), seed=1)
+    bank = bank_for_localising(estimator.predictor, horse_shape.embedding, horse_shape.mesh)
     big = Localiser(estimator.predictor.refiner).locate(img.resize((1280, 960)), bank, horse_shape.mesh)
     assert box_iou(big.bbox_xywh, [2 * v for v in truth]) >= 0.5 and big.bbox_xywh[0] + big.bbox_xywh[2] <= 1280
 
@@ -116,3 +121,17 @@ def test_cli_detect_and_bbox_together_is_one_error_line(tmp_path):
               ok=False)
     assert res.returncode == 1
     assert res.stderr.strip().startswith("error:") and "--detect" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_a_folder_run_lists_the_photos_whose_object_was_not_found(capsys):
+    from rich.console import Console
+
+    from pfs_cli.cli.predict import report_not_found
+
+    recs = [{"image": "a.jpg", "found": True, "localisation": {"reason": None}},
+            {"image": "b.jpg", "found": False, "localisation": {"reason": "ambiguous: 2 places score within 0.05"}},
+            {"image": "c.jpg"}]  # (a given box: no "found")
+    report_not_found(recs, single=False, console=Console(stderr=True))
+    err = capsys.readouterr().err
+    assert "1 of 3 photos: the object was not found" in err
+    assert "not found: b.jpg: ambiguous" in err and "a.jpg" not in err and "c.jpg" not in err
