@@ -8,7 +8,8 @@ rows whose weights are not at hand: the files OUT_DIR lacks are taken from it, a
 lmo-dev run when OUT_DIR's lmo-dev run has none. accuracy.md names each row taken so.
 
 Copies the small summaries into benchmarks/results/accuracy/ (never the photos or crops of the
-benchmark data) and writes the tables from them: nothing in accuracy.md is typed by hand.
+benchmark data) and writes the tables from them: nothing in accuracy.md is typed by hand, but for the sections
+of benchmarks/sections/ (measured by commands they name), copied in verbatim.
 """
 
 from __future__ import annotations
@@ -49,6 +50,15 @@ def by_elevation_table(syn_mv: dict, lmo_report: Path) -> list[str]:
     from error_by_elevation import table_lines
 
     return table_lines({"novel": syn_mv, "lmo-dev": json.loads(lmo_report.read_text())})
+
+
+def section_lines() -> list[str]:
+    """benchmarks/sections/*.md verbatim, in name order: results measured by runs this script does not read (each
+    section names its commands), kept in their own files so that regenerating accuracy.md keeps them."""
+    L = []
+    for p in sorted((ROOT / "benchmarks" / "sections").glob("*.md")):
+        L += p.read_text().rstrip("\n").split("\n") + [""]
+    return L
 
 
 def confidence_lines(syn: dict, lmo: dict, syn_no_ref: dict | None, lmo_no_ref: dict | None) -> list[str]:
@@ -290,7 +300,7 @@ def main(out_dir: str, earlier: str | None = None) -> None:
           "weights, rotation error against the ground truth in the photo's JSON:", "",
           "| photo | predicted (az, el, ip) | ground truth | error (deg) |", "|---|---|---|---|"]
     k = L.index("## The shipped samples")
-    L[k:k] = confidence_lines(syn, lmo, syn.get("mv-no-refine"), lmo_no_ref)
+    L[k:k] = confidence_lines(syn, lmo, syn.get("mv-no-refine"), lmo_no_ref) + section_lines()
     sys.path.insert(0, str(ROOT))
     import numpy as np
 
