@@ -73,6 +73,7 @@ def test_train_comparator_writes_a_weight_set_and_resumes(tiny_cache, tmp_path):
     assert entry["provenance"]["trainer"] == "pfs train-comparator" and entry["first_block"] == 12
     assert entry["provenance"]["config"]["tuples"] == 6
     assert set(entry["metrics"]["validation_tuples"]) == {"start", "trained"}
+    assert "confidence" not in manifest  # the start weights' calibration was fitted to their comparator's scores
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in log] == [0, 1] and all(np.isfinite(r["loss"]) for r in log)
 

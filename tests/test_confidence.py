@@ -141,3 +141,18 @@ def test_folder_run_flags_and_lists_the_low_confidence_answers(tmp_path, weights
         jsonschema.validate(r, SCHEMA)
         f = answer_features(r["confidence"], None, None)
         assert r["confidence"]["overall"] == pytest.approx(cal.network.probability(f), abs=2e-4)
+
+
+def test_fp16_copy_keeps_the_calibration(tmp_path, weights):
+    """`python -m weights_tools fp16` re-saves the same network: its calibration goes along, hash-checked."""
+    from typer.testing import CliRunner
+
+    from pfs_cli.weights import load_weights
+    from weights_tools.cli import app
+
+    p = _calibrated_copy(tmp_path, weights["a"])
+    out = tmp_path / "half" / "a16.pt"
+    out.parent.mkdir()
+    res = CliRunner().invoke(app, ["fp16", str(p), "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    assert load_weights(out).calibration.as_dict()["models"] == load_weights(p).calibration.as_dict()["models"]

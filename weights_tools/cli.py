@@ -131,7 +131,8 @@ def fp16_cmd(
     out: Annotated[Path, typer.Option("--out", help="Output weight file (.pt); the manifest goes beside it.")],
 ) -> None:
     """Re-save weights with float16 storage (half the size): same name, provenance and config."""
-    from pfs_cli.weights import COMPARATOR_KEY, WeightsError, load_weights, read_manifest, save_comparator, save_weights
+    from pfs_cli.weights import (CALIBRATION_KEY, COMPARATOR_KEY, WeightsError, load_weights, read_manifest,
+                                 save_calibration, save_comparator, save_weights)
 
     try:
         src = load_weights(file, device="cpu", verify_hash=True)
@@ -142,6 +143,8 @@ def fp16_cmd(
         if src.comparator is not None:  # the refinement comparator goes along (it is float16 already)
             entry = src.manifest[COMPARATOR_KEY]
             save_comparator(src.comparator, out, entry.get("provenance", {}), entry.get("metrics"))
+        if src.calibration is not None:  # and the confidence calibration (the same network, in float16)
+            save_calibration(src.calibration, out, src.manifest[CALIBRATION_KEY].get("metrics"))
         manifest = read_manifest(out)
     except (WeightsError, OSError) as e:
         _fail(e)

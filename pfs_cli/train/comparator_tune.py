@@ -195,7 +195,7 @@ def train_comparator(cfg: ComparatorConfig, log=print) -> dict:
     """Tuples, fine-tuning and the weight set (see the module doc). Resumable: run it again with the same
     config and it goes on from the chunks and the epoch it finished."""
     from pfs_cli.io import file_sha256
-    from pfs_cli.weights import COMPARATOR_KEY, manifest_path, read_manifest, save_comparator
+    from pfs_cli.weights import CALIBRATION_KEY, COMPARATOR_KEY, manifest_path, read_manifest, save_comparator
 
     src = _check_setup(cfg)
     run = Path(cfg.run_dir)
@@ -218,6 +218,8 @@ def train_comparator(cfg: ComparatorConfig, log=print) -> dict:
     copy_atomic(src, out)
     manifest = read_manifest(src)
     manifest.pop(COMPARATOR_KEY, None)
+    # the confidence calibration was fitted to the old comparator's scores: a new set has none until refitted
+    manifest.pop(CALIBRATION_KEY, None)
     write_text_atomic(manifest_path(out), json.dumps(manifest, indent=2) + "\n")
     provenance = {
         "kind": "trained",
