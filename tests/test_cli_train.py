@@ -2,9 +2,12 @@
 
 import json
 
+import pytest
+
 from cli_helpers import pfs
 
 
+@pytest.mark.slow  # about 60 s: the suite's longest; `make test-slow` runs it (the suite stays under 10 min)
 def test_corpora_cache_train_and_synthetic_eval(tmp_path):
     pfs("data", "build-corpora", "--out", tmp_path / "data", "--corpora", "procedural", "--n-procedural", 8)
     man = tmp_path / "data" / "manifests" / "procedural.json"

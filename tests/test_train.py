@@ -97,6 +97,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # about 16 s (two processes); `make test-slow` runs it (the suite stays under 10 min)
 def test_two_process_ddp_matches_one_process(tiny_cache, tmp_path):
     fixed = {"azimuth_shift_deg": 0, "flip_prob": 0, "inplane_rot_deg": 0}
     kw = dict(steps=16, batch_size=16, bf16=False, log_every=4, augment=fixed)
