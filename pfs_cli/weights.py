@@ -204,6 +204,25 @@ def load_weights(name_or_path: str | os.PathLike | None = None, device: str | to
 COMPARATOR_KEY = "refine_comparator"
 
 
+def _entry_file(manifest: dict[str, Any], weights_path, key: str, fields: tuple, what: str, verify_hash: bool):
+    """(entry, path) of the file beside the weights that the manifest's ``key`` names, its fields present, the file
+    there and (``verify_hash``) its sha256 the entry's; None when the manifest names none. One WeightsError line."""
+    entry = manifest.get(key)
+    if entry is None:
+        return None
+    mp = manifest_path(weights_path)
+    if not isinstance(entry, dict) or not set(fields) <= set(entry):
+        names = ", ".join(fields[:-1]) + " and " + fields[-1]
+        raise WeightsError(f"{mp}: '{key}' needs {names}; restore the original .json")
+    path = Path(weights_path).parent / str(entry["file"])
+    if not path.is_file():
+        raise WeightsError(f"{path}: {what} named in {mp.name} is missing; keep it beside the weights")
+    if verify_hash and file_sha256(path) != entry["sha256"]:
+        raise WeightsError(f"{path}: sha256 does not match {mp.name}'s {key}; the file is corrupt or "
+                           "not the one the manifest describes: restore it")
+    return entry, path
+
+
 def comparator_path(weights_path: str | os.PathLike) -> Path:
     """``<dir>/<stem>.comparator.pt`` beside ``<dir>/<stem>.pt``."""
     p = Path(weights_path)
@@ -214,18 +233,12 @@ def load_comparator(manifest: dict[str, Any], weights_path: str | os.PathLike,
                     verify_hash: bool = True) -> MatchComparator | None:
     """The refinement comparator that the manifest names (``refine_comparator``), checked and loaded
     strictly; None when the manifest names none."""
-    entry = manifest.get(COMPARATOR_KEY)
-    if entry is None:
+    found = _entry_file(manifest, weights_path, COMPARATOR_KEY, ("file", "sha256", "first_block"),
+                        "the comparator file", verify_hash)
+    if found is None:
         return None
+    entry, path = found
     mp = manifest_path(weights_path)
-    if not isinstance(entry, dict) or not {"file", "sha256", "first_block"} <= set(entry):
-        raise WeightsError(f"{mp}: '{COMPARATOR_KEY}' needs file, sha256 and first_block; restore the original .json")
-    path = Path(weights_path).parent / str(entry["file"])
-    if not path.is_file():
-        raise WeightsError(f"{path}: the comparator file named in {mp.name} is missing; keep it beside the weights")
-    if verify_hash and file_sha256(path) != entry["sha256"]:
-        raise WeightsError(f"{path}: sha256 does not match {mp.name}'s {COMPARATOR_KEY}; the file is corrupt or "
-                           "not the one the manifest describes: restore it")
     try:
         with _skip_random_init():
             comparator = MatchComparator(int(entry["first_block"]))
@@ -276,20 +289,12 @@ def load_calibration(manifest: dict[str, Any], weights_path: str | os.PathLike, 
     (``confidence``), hash-checked and validated; None when the manifest names none."""
     from pfs_cli.predict.confidence import Calibration
 
-    entry = manifest.get(CALIBRATION_KEY)
-    if entry is None:
+    found = _entry_file(manifest, weights_path, CALIBRATION_KEY, ("file", "sha256"), "the confidence calibration",
+                        verify_hash)
+    if found is None:
         return None
-    mp = manifest_path(weights_path)
-    if not isinstance(entry, dict) or not {"file", "sha256"} <= set(entry):
-        raise WeightsError(f"{mp}: '{CALIBRATION_KEY}' needs file and sha256; restore the original .json")
-    path = Path(weights_path).parent / str(entry["file"])
-    if not path.is_file():
-        raise WeightsError(f"{path}: the confidence calibration named in {mp.name} is missing; keep it beside the weights")
-    if verify_hash and file_sha256(path) != entry["sha256"]:
-        raise WeightsError(f"{path}: sha256 does not match {mp.name}'s {CALIBRATION_KEY}; the file is corrupt or "
-                           "not the one the manifest describes: restore it")
     try:
-        return Calibration.read(path)
+        return Calibration.read(found[1])
     except ValueError as e:
         raise WeightsError(f"{e}; restore the original file") from None
 
