@@ -29,6 +29,7 @@ import numpy as np
 
 
 from pfs_cli.camera import Intrinsics, bbox_center, egocentric_to_allocentric, mask_to_bbox, ray_direction
+from pfs_cli.evaluate.bop_format import gt_box_to_bop
 from pfs_cli.pose import axis_angle_to_rotation, random_rotation, rotation_to_viewpoint
 
 OBJ_ASYM = 1
@@ -175,8 +176,8 @@ def make_tiny_bop(
                 vf = n_vis / n_all if n_all else 0.0
                 info_list.append(
                     {
-                        "bbox_obj": list(mask_to_bbox(res.mask) or (-1, -1, -1, -1)),
-                        "bbox_visib": list(mask_to_bbox(visible) or (-1, -1, -1, -1)),
+                        "bbox_obj": gt_box_to_bop(mask_to_bbox(res.mask) or (-1, -1, 0, 0)),
+                        "bbox_visib": gt_box_to_bop(mask_to_bbox(visible) or (-1, -1, 0, 0)),
                         "px_count_all": n_all,
                         "px_count_valid": n_all,
                         "px_count_visib": n_vis,

@@ -86,6 +86,23 @@ def test_reader_symmetries_and_diameters(tiny):
     assert asym.eval_model_path is None  # no models_eval/ here: ADD uses the model's vertices
 
 
+def test_ground_truth_boxes_count_pixels_as_pfs_boxes_do(tiny):
+    """BOP writes w = x_max - x_min (bop_toolkit's calc_2d_bbox); pfs boxes count the pixels: one more."""
+    from pfs_cli.camera import mask_to_bbox
+    from pfs_cli.evaluate.bop_format import gt_box_from_bop, gt_box_to_bop
+
+    mask = np.zeros((40, 60), bool)
+    mask[5:25, 10:50] = True  # x 10..49, y 5..24: 40 x 20 pixels
+    assert mask_to_bbox(mask) == (10, 5, 40, 20)
+    assert gt_box_to_bop(mask_to_bbox(mask)) == [10, 5, 39, 19]  # what BOP's scene_gt_info.json holds
+    assert gt_box_from_bop([10, 5, 39, 19]) == (10.0, 5.0, 40.0, 20.0)
+    info = json.loads((tiny.root / "test" / "000001" / "scene_gt_info.json").read_text())
+    ds = load_bop_dataset(tiny.root, min_visib=0.0)
+    for inst in ds.instances:
+        raw = info[str(inst.im_id)][inst.gt_index]["bbox_visib"]
+        assert inst.bbox_visib == (raw[0], raw[1], raw[2] + 1, raw[3] + 1)
+
+
 def test_box_sources(tiny, tmp_path):
     ds = load_bop_dataset(tiny.root, box="gt_obj", min_visib=0.0)
     assert all(i.bbox_xywh == i.bbox_obj for i in ds.instances)

@@ -57,6 +57,7 @@ def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_me
 
     from ..camera import Intrinsics, mask_to_bbox
     from ..io import write_text_atomic
+    from ..evaluate.bop_format import gt_box_to_bop
     from ..mesh import load_mesh
     from ..render import Renderer
     from .backgrounds import background
@@ -120,7 +121,7 @@ def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_me
                 Image.fromarray(img).save(scene / "rgb" / f"{name}.jpg", quality=92)
                 scene_gt[str(im_id)] = [{"obj_id": k + 1, "cam_R_m2c": np.asarray(R).reshape(-1).tolist(),
                                          "cam_t_m2c": (np.asarray(t) * MODEL_MM).tolist()}]
-                scene_info[str(im_id)] = [{"bbox_obj": [int(v) for v in box], "bbox_visib": [int(v) for v in vbox],
+                scene_info[str(im_id)] = [{"bbox_obj": gt_box_to_bop(box), "bbox_visib": gt_box_to_bop(vbox),
                                            "px_count_all": n_all, "px_count_visib": n_vis,
                                            "visib_fract": round(n_vis / n_all, 4)}]
                 scene_cam[str(im_id)] = {"cam_K": np.asarray(intr.K).reshape(-1).tolist(), "depth_scale": 1.0}

@@ -13,7 +13,10 @@ Dataset layout (https://github.com/thodan/bop_toolkit/blob/master/docs/bop_datas
 Frames: BOP's ``cam_R_m2c``/``cam_t_m2c`` are ``R_orig2cam``/``t_orig2cam`` (:class:`BopInstance`;
 ``R_obj2cam``/``t_obj2cam`` of a pfs-pose/1 record): the model file's frame (``orig``) in an OpenCV
 camera, t in mm. Ground-truth rotations are
-projected to SO(3) on reading. Boxes read from a file and their assignment to instances:
+projected to SO(3) on reading. Ground-truth boxes (``scene_gt_info.json``) follow bop_toolkit's ``calc_2d_bbox``:
+``w = x_max - x_min`` of the mask's pixel indices, one pixel short of the pfs box (``w`` counts the pixels, as
+:func:`pfs_cli.camera.mask_to_bbox`); :func:`gt_box_from_bop` adds the pixel on reading, :func:`gt_box_to_bop`
+takes it off on writing (a 60 px object's box one pixel short puts the translation 1.7% too far). Boxes read from a file and their assignment to instances:
 :mod:`pfs_cli.evaluate.bop_boxes`; the evaluation harness: :mod:`pfs_cli.evaluate.bop`.
 
 Errors in the dataset raise :class:`BopError`, one line naming the file and the problem.
@@ -146,6 +149,23 @@ def parse_box(value, path: Path, where: str, name: str) -> tuple | None:
     if a[2] <= 0 or a[3] <= 0:
         return None
     return tuple(float(v) for v in a)
+
+
+def gt_box_from_bop(box_bop) -> tuple:
+    """A ground-truth box of BOP (``w = x_max - x_min``, pixel indices) -> the pfs box (``w`` = pixels covered)."""
+    x, y, w, h = (float(v) for v in box_bop)
+    return x, y, w + 1.0, h + 1.0
+
+
+def gt_box_to_bop(box_xywh) -> list:
+    """The inverse of :func:`gt_box_from_bop`, for writing ``scene_gt_info.json`` (integers, as BOP has them)."""
+    x, y, w, h = (int(round(float(v))) for v in box_xywh)
+    return [x, y, w - 1, h - 1]
+
+
+def _gt_box(value, path: Path, where: str, name: str) -> tuple | None:
+    box = parse_box(value, path, where, name)
+    return None if box is None else gt_box_from_bop(box)
 
 
 def _obj_key(k: str, path: Path) -> int:
@@ -283,9 +303,9 @@ def read_scene(scene_dir: Path, need_info: bool = True) -> list[BopInstance]:
                 if not isinstance(e, dict):
                     raise BopError(f"{info_path}: {where}: expected an object")
                 if "bbox_obj" in e:
-                    bbox_obj = parse_box(e["bbox_obj"], info_path, where, "bbox_obj")
+                    bbox_obj = _gt_box(e["bbox_obj"], info_path, where, "bbox_obj")
                 if "bbox_visib" in e:
-                    bbox_visib = parse_box(e["bbox_visib"], info_path, where, "bbox_visib")
+                    bbox_visib = _gt_box(e["bbox_visib"], info_path, where, "bbox_visib")
                 if "visib_fract" in e:
                     visib = float(_numbers(e["visib_fract"], 1, info_path, where, "visib_fract")[0])
             out.append(
