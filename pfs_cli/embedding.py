@@ -22,6 +22,12 @@ does not match the feature is refused ("edited or corrupt"). The optional ``symm
 style; :func:`pfs_cli.symmetry.check_symmetry_meta`) is checked when present; files without it load. The meta is not hashed: its fields are
 checked one by one instead. What only the weights know (the feature's length) is checked by
 :meth:`pfs_cli.predict.Predictor.check_embedding`.
+
+The optional template bank (``template_features`` float16 and ``meta["templates"]``; see
+:class:`TemplateBank`): :data:`BANK_FORMAT` ``pfs-templates/2`` may store one row per symmetry class of
+templates (``template_classes``: int32 [E * A], each template's row; ``meta["templates"]["symmetry"]``: the
+symmetry the classes were made with) and is expanded to one row per template on load. Files of
+``pfs-templates/1`` (one row per template, before classes) still load; any other is one line.
 """
 
 from __future__ import annotations
@@ -56,7 +62,8 @@ class EmbeddingError(PfsError):
     """An embedding file that cannot be used with these weights."""
 
 
-BANK_FORMAT = "pfs-templates/1"
+BANK_FORMAT = "pfs-templates/2"  # /2: optional symmetry classes (template_classes); /1 files still load
+BANK_FORMATS_READ = ("pfs-templates/1", BANK_FORMAT)
 
 
 @dataclass
@@ -70,6 +77,11 @@ class TemplateBank:
     # BANK_FORMAT, the scorer ("comparator" or "match features"), the comparator's sha256 (or None),
     # distance_radii and render_px of the renders, features_sha256
     meta: dict
+    # [E * A] int: for each template, the row of its symmetry class's representative (the only one rendered;
+    # the others carry its features), or None: every template rendered (an asymmetric shape, a /1 file).
+    # The meta then holds "symmetry" ({symmetries_continuous, symmetries_discrete}: what the classes were
+    # made with) and "class_tol_deg".
+    classes: np.ndarray | None = field(default=None, repr=False, compare=False)
     # the shape's symmetry classes (pfs_cli.predict.symmetric.Quotient), set by the predictor before a search so
     # that its candidates are distinct classes; not saved (the embedding's meta "symmetry" is)
     quotient: object | None = field(default=None, repr=False, compare=False)
@@ -78,10 +90,27 @@ class TemplateBank:
     def n_templates(self) -> int:
         return int(self.features.shape[0])
 
+    @property
+    def n_rendered(self) -> int:
+        """How many templates were rendered: one per class (all of them without classes)."""
+        return self.n_templates if self.classes is None else int(np.unique(self.classes).size)
+
+    def stored(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """What a file holds: the representatives' rows and each template's row among them (None: all rows)."""
+        if self.classes is None:
+            return self.features, None
+        reps, index = np.unique(self.classes, return_inverse=True)
+        return self.features[reps], index.astype(np.int32)
+
 
 def features_sha256(features: np.ndarray) -> str:
     """sha256 of a template bank's float16 little-endian C-order bytes."""
     return hashlib.sha256(np.ascontiguousarray(features, dtype="<f2").tobytes()).hexdigest()
+
+
+def classes_sha256(index: np.ndarray) -> str:
+    """sha256 of a bank's template -> row index (int32 little-endian)."""
+    return hashlib.sha256(np.ascontiguousarray(index, dtype="<i4").tobytes()).hexdigest()
 
 
 @dataclass
@@ -150,10 +179,15 @@ def save_embedding(emb: ShapeEmbedding, path: str | os.PathLike) -> Path:
     arrays = {"feature": feature}
     if emb.templates is not None:
         b = emb.templates
-        meta_dict["templates"] = {**b.meta, "features_sha256": features_sha256(b.features),
+        rows, index = b.stored()
+        meta_dict["templates"] = {**b.meta, "format": BANK_FORMAT, "features_sha256": features_sha256(rows),
                                   "azimuths_deg": [float(a) for a in b.azimuths_deg],
                                   "elevations_deg": [float(e) for e in b.elevations_deg]}
-        arrays["template_features"] = np.ascontiguousarray(b.features, dtype=np.float16)
+        meta_dict["templates"].pop("classes_sha256", None)
+        arrays["template_features"] = np.ascontiguousarray(rows, dtype=np.float16)
+        if index is not None:
+            meta_dict["templates"]["classes_sha256"] = classes_sha256(index)
+            arrays["template_classes"] = np.ascontiguousarray(index, dtype=np.int32)
     else:
         meta_dict.pop("templates", None)
     arrays["meta"] = np.frombuffer(json.dumps(meta_dict).encode("utf-8"), dtype=np.uint8)
@@ -172,7 +206,7 @@ def load_embedding(path: str | os.PathLike) -> ShapeEmbedding:
         raise EmbeddingError(f"{path}: no such embedding file")
     try:
         with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in ("feature", "meta", "template_features") if k in z.files}
+            arrays = {k: z[k] for k in ("feature", "meta", "template_features", "template_classes") if k in z.files}
     except Exception as e:
         raise EmbeddingError(f"{path}: not a pfs embedding file ({type(e).__name__}); make one with `pfs embed-shape`") from None
     if "meta" not in arrays:
@@ -192,7 +226,7 @@ def load_embedding(path: str | os.PathLike) -> ShapeEmbedding:
             raise _Invalid("it has no feature array")
         _check_meta(meta)
         feature = _check_feature(arrays["feature"], meta)
-        templates = _check_templates(arrays.get("template_features"), meta)
+        templates = _check_templates(arrays.get("template_features"), meta, arrays.get("template_classes"))
     except _Invalid as e:
         raise EmbeddingError(f"{path}: {e}; re-create it with `pfs embed-shape MESH --out {path}`") from None
     return ShapeEmbedding(None if feature.size == 0 else feature, meta, path=path, templates=templates)
@@ -338,21 +372,34 @@ def _check_feature(raw: np.ndarray, meta: dict) -> np.ndarray:
     return feature
 
 
-def _check_templates(raw: np.ndarray | None, meta: dict) -> TemplateBank | None:
-    """The template bank of a file (None when it holds none), checked against ``meta["templates"]``."""
+def _check_templates(raw: np.ndarray | None, meta: dict, index: np.ndarray | None = None) -> TemplateBank | None:
+    """The template bank of a file (None when it holds none), checked against ``meta["templates"]``; a bank
+    stored per symmetry class (``index``: each template's row) comes back expanded to one row per template."""
     t = meta.get("templates")
     if raw is None and t is None:
+        if index is not None:
+            raise _Invalid("it has template classes but no template bank")
         return None
     if raw is None or not isinstance(t, dict):
         raise _Invalid("its template bank lacks its " + ("features" if raw is None else "meta entry"))
-    if t.get("format") != BANK_FORMAT:
-        raise _Invalid(f"its templates are not {BANK_FORMAT}")
+    if t.get("format") not in BANK_FORMATS_READ:
+        raise _Invalid(f"its templates are {t.get('format')!r}, not one of {', '.join(BANK_FORMATS_READ)} "
+                       "(made by another version of pfs)")
     az, el = t.get("azimuths_deg"), t.get("elevations_deg")
     if not (_numbers(az) and az and _numbers(el) and el):
         raise _Invalid("its templates' azimuths_deg and elevations_deg are not lists of finite numbers")
-    if raw.dtype != np.float16 or raw.ndim != 2 or raw.shape[0] != len(az) * len(el) or raw.shape[1] < 1:
+    n = len(az) * len(el)
+    per_class = index is not None or "classes_sha256" in t or t.get("symmetry") is not None
+    if per_class:
+        if t.get("format") != BANK_FORMAT or index is None:
+            raise _Invalid("its template bank's symmetry classes are incomplete (template_classes, classes_sha256 "
+                           f"and symmetry go together, format {BANK_FORMAT})")
+        if index.dtype != np.int32 or index.ndim != 1 or index.shape[0] != n:
+            raise _Invalid(f"its template_classes are a {index.dtype} array of shape {list(index.shape)}, not int32 [{n}]")
+    rows = n if not per_class else raw.shape[0] if raw.ndim == 2 else -1
+    if raw.dtype != np.float16 or raw.ndim != 2 or raw.shape[0] != rows or raw.shape[1] < 1 or rows < 1:
         raise _Invalid(f"its template features are a {raw.dtype} array of shape {list(raw.shape)}, not float16 "
-                       f"[{len(az) * len(el)}, D]")
+                       f"[{n if not per_class else 'classes'}, D]")
     if not np.isfinite(raw).all():
         raise _Invalid("its template features hold NaN or infinite values")
     norms = np.linalg.norm(raw.astype(np.float32), axis=1)
@@ -361,10 +408,24 @@ def _check_templates(raw: np.ndarray | None, meta: dict) -> TemplateBank | None:
     if t.get("features_sha256") != features_sha256(raw):
         raise _Invalid("its template features do not match the features_sha256 recorded when it was written "
                        "(edited or corrupt)")
+    classes = None
+    if per_class:
+        if t.get("classes_sha256") != classes_sha256(index):
+            raise _Invalid("its template_classes do not match the classes_sha256 recorded when it was written "
+                           "(edited or corrupt)")
+        if index.min() < 0 or index.max() >= rows or np.unique(index).size != rows:
+            raise _Invalid(f"its template_classes do not use each of its {rows} rows")
+        sym = t.get("symmetry")
+        if not isinstance(sym, dict) or not isinstance(sym.get("symmetries_continuous"), list) \
+                or not isinstance(sym.get("symmetries_discrete"), list):
+            raise _Invalid("its templates' symmetry is not {symmetries_continuous, symmetries_discrete}")
+        first = np.full(rows, n)
+        np.minimum.at(first, index, np.arange(n))
+        classes, raw = first[index], raw[index]  # each template: its representative's row and features
     for key in ("scorer", "distance_radii", "render_px"):
         if key not in t:
             raise _Invalid(f"its templates lack {key}")
-    return TemplateBank(np.asarray(az, float), np.asarray(el, float), raw, dict(t))
+    return TemplateBank(np.asarray(az, float), np.asarray(el, float), raw, dict(t), classes)
 
 
 def is_embedding_path(path: str | os.PathLike) -> bool:

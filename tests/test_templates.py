@@ -105,7 +105,10 @@ def test_the_search_finds_the_pose_far_from_the_network_answer_with_few_renders(
 def test_the_bank_is_saved_in_the_embedding_and_used_without_rendering_again(tmp_path, shipped, horse, horse_bank,
                                                                            monkeypatch, one_torch_thread):
     emb = shipped.embed_mesh(horse)
+    assert emb.templates is None  # made once the symmetry is known (templates_for)
+    shipped.templates_for(emb, horse)
     assert emb.templates is not None and emb.templates.n_templates == horse_bank.n_templates
+    assert emb.templates.classes is None and emb.templates.n_rendered == horse_bank.n_templates  # asymmetric
     path = save_embedding(emb, tmp_path / "horse.npz")
     back = load_embedding(path)
     np.testing.assert_array_equal(back.templates.features, emb.templates.features)

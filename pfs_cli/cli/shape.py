@@ -169,17 +169,21 @@ def embed_shape_cmd(
     mesh = load_mesh(mesh_path, up=up)
     emb = predictor.embed_mesh(mesh)
     apply_to_embedding(emb, sym_mode, mesh)  # the shape's symmetry, in the file's meta (issue 30)
+    predictor.templates_for(emb, mesh)  # the template bank (with --refine): one render per symmetry class
     save_embedding(emb, out)
     dt = time.perf_counter() - t0
     info = {"embedding": str(out), "mesh": str(mesh_path), "mesh_sha256": mesh.sha256, "weights": predictor.weights_id,
             "encoder": predictor.config.encoder, "dim": 0 if emb.feature is None else int(emb.feature.shape[-1]),
             "tta_transforms": len(emb.meta.get("tta", [])) or 1,
             "templates": 0 if emb.templates is None else emb.templates.n_templates,
+            "templates_rendered": 0 if emb.templates is None else emb.templates.n_rendered,
             "symmetry": (emb.meta.get("symmetry") or {}).get("kind", "none"), "seconds": round(dt, 3)}
     if as_json:
         print(json.dumps(info))
     else:
         bank = f", {info['templates']} templates" if info["templates"] else ""
+        if info["templates_rendered"] != info["templates"]:
+            bank += f" ({info['templates_rendered']} rendered: one per symmetry class)"
         sym = f", symmetry {info['symmetry']}" if info["symmetry"] != "none" else ""
         stderr_console().print(f"[green]wrote[/] {out} ({info['encoder']}, {info['dim']} values{bank}{sym}) in {dt:.2f} s")
 

@@ -150,13 +150,15 @@ class PoseEstimator:
         this estimator's ``symmetry`` mode (:func:`pfs_cli.predict.symmetric.apply_to_embedding`)."""
         from .symmetric import apply_to_embedding
 
-        if shape.embedding is None:
-            t0 = time.perf_counter()
+        t0 = time.perf_counter() if shape.embedding is None else None
+        if t0 is not None:
             shape.embedding = self.predictor.embed_mesh(shape.mesh)
-            shape.embed_ms = (time.perf_counter() - t0) * 1000
         emb = shape.embedding
         need_mesh = self.symmetry == "auto" and "symmetry" not in emb.meta
         apply_to_embedding(emb, self.symmetry, self.mesh_of(shape) if need_mesh else None)
+        if t0 is not None:  # the template bank, once the symmetry is known: one render per symmetry class
+            self.predictor.templates_for(emb, shape.mesh)
+            shape.embed_ms = (time.perf_counter() - t0) * 1000
         return shape
 
     def shape(self, mesh_or_embedding, up: str = "y") -> Shape:

@@ -407,8 +407,9 @@ def bank_for_localising(predictor, embedding, mesh):
     now from ``mesh`` and kept on the embedding (also when refinement is off)."""
     from .templates import bank_fits
 
-    if embedding.templates is None or not bank_fits(embedding.templates, predictor.refiner):
-        embedding.templates = predictor.refiner.build_bank(mesh)
+    sym = embedding.meta.get("symmetry")
+    if embedding.templates is None or not bank_fits(embedding.templates, predictor.refiner, sym):
+        embedding.templates = predictor.refiner.build_bank(mesh, sym)
     return embedding.templates
 
 

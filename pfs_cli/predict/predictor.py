@@ -185,10 +185,7 @@ class Predictor:
             with torch.inference_mode(), self._autocast():
                 feature = self.model.encode_shape(x.to(self.device)).float().cpu().numpy()
             feature = feature if "tta" in meta else feature[0]
-        emb = ShapeEmbedding(feature, meta, mesh=mesh)
-        if mesh is not None:
-            self.templates_for(emb, mesh)
-        return emb
+        return ShapeEmbedding(feature, meta, mesh=mesh)  # the bank: templates_for, once the symmetry is set
 
     def templates_for(self, emb: ShapeEmbedding, mesh):
         """The embedding's template bank when this predictor refines with one: the one it holds if it fits
@@ -198,8 +195,8 @@ class Predictor:
             return None
         from .templates import bank_fits
 
-        if emb.templates is None or not bank_fits(emb.templates, self.refiner):
-            emb.templates = self.refiner.build_bank(mesh)
+        if emb.templates is None or not bank_fits(emb.templates, self.refiner, emb.meta.get("symmetry")):
+            emb.templates = self.refiner.build_bank(mesh, emb.meta.get("symmetry"))  # one render per class
         return emb.templates
 
     def _tta_views(self, mesh, transforms):

@@ -262,11 +262,15 @@ class Refiner:
         return self.refine(mesh, query, dec.viewpoint(j), distance, alternatives=dec.alternatives(j),
                            log_prior=lambda v: dec.log_prior(j, v), log_belief=lambda v: dec.log_belief(j, v))
 
-    def build_bank(self, mesh):
-        """The template bank of ``mesh`` at this config's grid (:func:`pfs_cli.predict.templates.build_bank`)."""
+    def build_bank(self, mesh, symmetry: dict | None = None):
+        """The template bank of ``mesh`` at this config's grid (:func:`pfs_cli.predict.templates.build_bank`),
+        one render per class of the shape's ``symmetry`` (an embedding's meta ``"symmetry"``, or None)."""
+        from .symmetric import Quotient
         from .templates import build_bank
 
-        return build_bank(self, mesh, self.cfg.bank_azimuth_step_deg, self.cfg.bank_elevations_deg)
+        quotient = Quotient.of(symmetry, mesh.R_orig2canon) if symmetry else None
+        return build_bank(self, mesh, self.cfg.bank_azimuth_step_deg, self.cfg.bank_elevations_deg,
+                          quotient=quotient, symmetry=symmetry)
 
     def refine_with_bank(self, mesh, query, bank, dec, j: int, distance: float | None = None) -> RefineResult:
         """Refine sample ``j`` of a decoded batch by the global search over ``bank`` (its template bank): the

@@ -17,6 +17,14 @@ angles are then refined below the grid step by a parabola through its neighbours
 search reports the best cell, its score, the runner-up in another basin and the margin between them.
 
 The rendered **polish** (:class:`pfs_cli.predict.refine.Refiner`'s climb) then starts from the candidates.
+
+**Symmetric shapes** (issue 30): templates whose rotations are one class up to the shape's symmetry (class
+distance, :meth:`pfs_cli.predict.symmetric.Quotient.distances_deg`, below half the grid step:
+:func:`template_classes`) show the same picture, so :func:`build_bank` renders one representative per class
+(the first of the grid's order: elevation-major, azimuth ascending) and gives the others its features; for a
+continuous symmetry about the up axis a whole azimuth ring is one render. The search is unchanged (it scores
+every template). The bank records the symmetry its classes were made with, and :func:`bank_fits` refuses it
+for an embedding whose symmetry differs (``--symmetry none`` on a symmetric bank: rendered again in full).
 """
 
 from __future__ import annotations
@@ -33,26 +41,73 @@ def bank_grid(azimuth_step_deg: float, elevations_deg) -> tuple[np.ndarray, np.n
     return np.arange(n) * (360.0 / n), np.asarray(sorted(float(e) for e in elevations_deg))
 
 
-def build_bank(refiner, mesh, azimuth_step_deg: float, elevations_deg, batch: int = 48) -> TemplateBank:
+def class_tolerance_deg(azimuths_deg, elevations_deg) -> float:
+    """Half the grid's finest step (azimuth step, or the closest two elevations): templates closer than this up
+    to the symmetry are one class."""
+    steps = [360.0 / len(azimuths_deg)] + [float(d) for d in np.diff(np.asarray(elevations_deg, float)) if d > 0]
+    return 0.5 * min(steps)
+
+
+def template_classes(azimuths_deg, elevations_deg, quotient, tol_deg: float) -> np.ndarray:
+    """[E * A]: for each template (row ``e * A + a``) the row of its class's representative, the first
+    template of the grid's order within ``tol_deg`` of it up to the symmetry ``quotient`` (greedy: each
+    template joins the first representative that holds it)."""
+    rots = np.stack([viewpoint_to_rotation(Viewpoint(float(a), float(e), 0.0))
+                     for e in elevations_deg for a in azimuths_deg])
+    classes = np.full(len(rots), -1, dtype=np.int64)
+    for i in range(len(rots)):
+        if classes[i] >= 0:
+            continue
+        classes[i] = i
+        free = np.flatnonzero(classes < 0)
+        if free.size:
+            classes[free[quotient.distances_deg(rots[i], rots[free]) < tol_deg]] = i
+    return classes
+
+
+def build_bank(refiner, mesh, azimuth_step_deg: float, elevations_deg, batch: int = 48, quotient=None,
+               symmetry: dict | None = None) -> TemplateBank:
     """Render and encode the templates of ``mesh`` (a loaded Mesh) with a :class:`Refiner`'s renderer and
-    scorer, at its default camera distance."""
+    scorer, at its default camera distance. With the shape's symmetry ``quotient``
+    (:class:`pfs_cli.predict.symmetric.Quotient`, from ``symmetry``: the embedding's meta, BOP lists), only
+    one template per class is rendered (:func:`template_classes`)."""
     azimuths, elevations = bank_grid(azimuth_step_deg, elevations_deg)
     vps = [Viewpoint(float(a), float(e), 0.0) for e in elevations for a in azimuths]
+    classes, tol = None, None
+    if quotient is not None:
+        tol = class_tolerance_deg(azimuths, elevations)
+        classes = template_classes(azimuths, elevations, quotient, tol)
+        if (classes == np.arange(len(classes))).all():  # no two templates alike: a plain bank
+            classes = None
+    todo = list(range(len(vps))) if classes is None else [int(i) for i in np.unique(classes)]
     distance = float(refiner.cfg.distance_radii)
     rows = []
-    for s in range(0, len(vps), batch):
-        crops = refiner.render_crops(mesh, [viewpoint_to_rotation(v) for v in vps[s : s + batch]], distance)
+    for s in range(0, len(todo), batch):
+        crops = refiner.render_crops(mesh, [viewpoint_to_rotation(vps[i]) for i in todo[s : s + batch]], distance)
         rows.append(refiner.features(crops).numpy())
     features = np.concatenate(rows).astype(np.float16)
+    if classes is not None:  # each template gets its representative's row
+        features = features[np.searchsorted(np.asarray(todo), classes)]
     meta = {"format": BANK_FORMAT, "scorer": refiner.scorer_name, "comparator_sha256": refiner.comparator_sha256,
             "distance_radii": distance, "render_px": int(refiner.cfg.render_px),
-            "features_sha256": features_sha256(features)}
-    return TemplateBank(azimuths, elevations, features, meta)
+            "features_sha256": features_sha256(features),
+            "symmetry": None if classes is None else _symmetry_lists(symmetry),
+            "class_tol_deg": None if classes is None else round(tol, 6)}
+    return TemplateBank(azimuths, elevations, features, meta, classes)
 
 
-def bank_fits(bank: TemplateBank, refiner) -> bool:
+def _symmetry_lists(symmetry) -> dict | None:
+    """The BOP lists of a ``symmetry`` meta (what a bank's classes depend on), or None."""
+    if not symmetry or not (symmetry.get("symmetries_continuous") or symmetry.get("symmetries_discrete")):
+        return None
+    return {k: symmetry.get(k) or [] for k in ("symmetries_continuous", "symmetries_discrete")}
+
+
+def bank_fits(bank: TemplateBank, refiner, symmetry: dict | None = None) -> bool:
     """Whether a bank (an embedding file's) was made as ``refiner`` would make it: its scorer, the comparator's
-    sha256, the camera distance, the render size and the grid of the refiner's config."""
+    sha256, the camera distance, the render size and the grid of the refiner's config; a bank rendered per
+    symmetry class also needs the embedding's ``symmetry`` (its meta) to be the one of its classes (a bank
+    of every template fits any symmetry)."""
     cfg = refiner.cfg
     az, el = bank_grid(cfg.bank_azimuth_step_deg, cfg.bank_elevations_deg)
     m = bank.meta
@@ -60,7 +115,8 @@ def bank_fits(bank: TemplateBank, refiner) -> bool:
             and float(m.get("distance_radii", -1)) == float(cfg.distance_radii)
             and int(m.get("render_px", -1)) == int(cfg.render_px)
             and bank.azimuths_deg.shape == az.shape and np.allclose(bank.azimuths_deg, az, atol=1e-6)
-            and bank.elevations_deg.shape == el.shape and np.allclose(bank.elevations_deg, el, atol=1e-6))
+            and bank.elevations_deg.shape == el.shape and np.allclose(bank.elevations_deg, el, atol=1e-6)
+            and (bank.classes is None or m.get("symmetry") == _symmetry_lists(symmetry)))
 
 
 def rotate_crops(crop, angles_deg):
