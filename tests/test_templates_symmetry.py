@@ -1,5 +1,6 @@
 """The template bank of a symmetric shape (issue 30): one render per symmetry class, the others given its
-features; the classes kept in the embedding file (versioned, hash-checked, old files still load)."""
+features; the classes kept in the embedding file (versioned, hash-checked, old files still load); the polish
+spends no renders moving along a continuous symmetry."""
 
 import json
 import types
@@ -10,8 +11,8 @@ import trimesh
 
 from pfs_cli.embedding import EmbeddingError, ShapeEmbedding, load_embedding, save_embedding
 from pfs_cli.mesh import load_mesh
-from pfs_cli.pose import Viewpoint, viewpoint_to_rotation
-from pfs_cli.predict.refine import RefineConfig
+from pfs_cli.pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
+from pfs_cli.predict.refine import RefineConfig, Refiner, quotient_moves
 from pfs_cli.predict.symmetric import Quotient, resolve
 from pfs_cli.predict.templates import bank_fits, bank_grid, build_bank
 
@@ -158,3 +159,38 @@ def _meta(mesh, sym):
     if sym is not None:
         meta["symmetry"] = sym
     return meta
+
+
+def test_the_polish_renders_no_move_along_a_continuous_symmetry(meshes):
+    """At elevation 0 the camera's y turn of a shape round about its up axis is a turn along the symmetry:
+    the climb does not render it; a C2 shape's (or an asymmetric one's) moves are all rendered."""
+    from pfs_cli.predict.refine import _AXIS_MOVES, move
+
+    sym = {"cylinder": resolve("auto", meshes["cylinder"]), "C2": resolve("auto", meshes["C2"])}
+    qc = Quotient.of(sym["cylinder"], meshes["cylinder"].R_orig2canon)
+    qd = Quotient.of(sym["C2"], meshes["C2"].R_orig2canon)
+    R = viewpoint_to_rotation(Viewpoint(40.0, 0.0, 0.0))
+    cands = [move(R, m, 5.0) for m in _AXIS_MOVES]
+    kept = quotient_moves(qc, R, cands, 5.0)
+    assert len(kept) == 4  # camera x (elevation) and z (in-plane) turns; the two y turns dropped
+    for K in kept:
+        assert min(geodesic_error_deg(K, move(R, m, 5.0)) for m in _AXIS_MOVES if m[1] == 0) < 1e-4
+    assert len(quotient_moves(qd, R, cands, 5.0)) == 6
+
+    # the climb itself: every score call is counted; the best class is 12 deg up in elevation
+    target = viewpoint_to_rotation(Viewpoint(0.0, 12.0, 0.0))
+
+    def climb(quotient):
+        calls = []
+
+        def score(rots):
+            calls.append(len(rots))
+            return np.array([-qc.distance_deg(x, target) for x in rots])
+
+        fake = types.SimpleNamespace(cfg=CFG)
+        Rf, s = Refiner._climb(fake, R, score([R])[0], score, CFG.polish_steps_deg, False, quotient)
+        return sum(calls) - 1, s
+
+    full, s_full = climb(None)
+    quot, s_quot = climb(qc)
+    assert quot < full and s_quot >= s_full - 0.5 and s_quot > -2.0

@@ -175,6 +175,22 @@ def move(R_norm2cam: np.ndarray, steps: tuple[int, int, int], step_deg: float) -
     return D @ R_norm2cam
 
 
+def quotient_moves(quotient, R_norm2cam: np.ndarray, candidates: list, step_deg: float) -> list:
+    """The climb's ``candidates`` (rotations one ``step_deg`` move from ``R_norm2cam``) that move the
+    picture, up to the shape's symmetry ``quotient`` (:class:`pfs_cli.predict.symmetric.Quotient`): a move
+    whose class lies within half a step of the current one goes (mostly) along a continuous symmetry, and
+    one within half a step of an earlier kept move's class shows the same picture; neither is rendered.
+    For a discrete symmetry no small move is dropped (its members are far apart)."""
+    tol = 0.5 * float(step_deg)
+    cands = np.stack(candidates)
+    keep = np.flatnonzero(quotient.distances_deg(R_norm2cam, cands) >= tol)
+    out = []
+    for i in keep:
+        if not out or (quotient.distances_deg(cands[i], np.stack(out)) >= tol).all():
+            out.append(cands[i])
+    return out
+
+
 def flipped(vp: Viewpoint) -> Viewpoint:
     """The viewpoint turned 180 deg in azimuth: the front/back confusion."""
     return Viewpoint(vp.azimuth_deg + 180.0, vp.elevation_deg, vp.inplane_deg)
@@ -325,7 +341,7 @@ class Refiner:
         best = None
         for n, (R, t) in enumerate(zip(starts, first[:-1])):
             if cfg.polish_steps_deg:
-                R, t = self._climb(R, float(t), total, cfg.polish_steps_deg, grid_first=False)
+                R, t = self._climb(R, float(t), total, cfg.polish_steps_deg, grid_first=False, quotient=bank.quotient)
             if best is None or t > best[0]:
                 best = (float(t), R, n)
         t, R, n = best
@@ -392,13 +408,18 @@ class Refiner:
             else "match features"
         return RefineResult(rotation_to_viewpoint(R), s, kind, network_score, renders, lp, used)
 
-    def _climb(self, R, s: float, score, steps_deg, grid_first: bool):
+    def _climb(self, R, s: float, score, steps_deg, grid_first: bool, quotient=None):
         """Greedy ascent of ``score`` from rotation ``R`` (score ``s``): at each step size at most
-        ``moves_per_step`` accepted moves, the first size over the 26 grid moves if ``grid_first``."""
+        ``moves_per_step`` accepted moves, the first size over the 26 grid moves if ``grid_first``. With the
+        shape's symmetry ``quotient``, the climb moves in the quotient (:func:`quotient_moves`)."""
         for n, step in enumerate(steps_deg):
             moves = _GRID_MOVES if (n == 0 and grid_first) else _AXIS_MOVES
             for _ in range(self.cfg.moves_per_step):
                 cands = [move(R, m, step) for m in moves]
+                if quotient is not None:
+                    cands = quotient_moves(quotient, R, cands, step)
+                    if not cands:
+                        break
                 sc = score(cands)
                 j = int(np.argmax(sc))
                 if sc[j] <= s:
