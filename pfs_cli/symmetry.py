@@ -26,8 +26,11 @@ Method (:func:`detect_symmetries`):
 3. About a candidate axis: several unrelated angles (continuous), else the largest n-fold in
    2..12; half-turn flips about perpendicular axes are searched by a scan of the angle in the plane
    (refined), when the plane's two eigenvalues are equal.
-4. The found rotations are closed into a group (at most 60 members: the icosahedron's), every member
-   checked again, and the group written in the minimal form above.
+4. The found rotations are closed into a group (at most 60 members: the icosahedron's) one generator at a
+   time, highest order and best fit first: a generator about an axis within 5 degrees of a kept one's (the
+   same axis found twice, e.g. an eigenvector of a repeated eigenvalue and the refined flip near it) is
+   dropped, and so is one whose group overflows or has a member that fails the test; the result is always
+   a closed group, written in the minimal form above.
 
 Work is done in the mesh's ``norm`` frame (unit bounding sphere), so the tolerances do not depend
 on the file's units; the result is converted back to ``orig``. A fixed number of points is sampled
@@ -47,6 +50,7 @@ N_QUERY = 2500  # points rotated per test
 N_REFERENCE = 25000  # points of the KD-tree the rotated points are matched against
 MAX_FOLD = 12
 MAX_GROUP = 60
+MERGE_AXIS_DEG = 5.0  # two generators' axes closer than this are one axis estimated twice (D12's flips: 15 deg apart)
 CONTINUOUS_ANGLES_DEG = (23.0, 51.0, 97.0, 137.0, 163.0)  # unrelated to 360/n for n <= 12
 EIG_TOL = 0.05  # relative difference of two covariance eigenvalues taken as equal
 

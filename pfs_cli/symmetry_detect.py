@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from .symmetry import (CONTINUOUS_ANGLES_DEG, DEFAULT_TAIL_TOLERANCE, DEFAULT_TOLERANCE, EIG_TOL, MAX_FOLD, MAX_GROUP,
-                       N_QUERY, N_REFERENCE, Symmetries, fibonacci_sphere)
+                       MERGE_AXIS_DEG, N_QUERY, N_REFERENCE, Symmetries, fibonacci_sphere)
 from .pose import axis_angle_to_rotation
 
 
@@ -238,7 +238,7 @@ class _Detector:
             orders.append(o)
             gens += g
         if iso:  # a cube, a tetrahedron...: axes among the dominant normals and the farthest points
-            known = [_rot_axis(R) for R in _closure(gens)[1:]]
+            known = [_rot_axis(R) for R in self._build(gens, check=False)[1:]]
             for a in self.extra_axes():
                 if any(abs(float(a @ k)) > math.cos(math.radians(4)) for k in known):
                     continue  # an axis of the group found so far
@@ -247,18 +247,47 @@ class _Detector:
                     axes.append(_rot_axis(g[0]))
                     orders.append(o)
                     gens += g
-                    known = [_rot_axis(R) for R in _closure(gens)[1:]]
+                    known = [_rot_axis(R) for R in self._build(gens, check=False)[1:]]
         main = int(np.argmax(orders))
         if orders[main] > 1 or not iso:
             gens += self.flips(axes[main], orders[main])
         return self._group(gens)
 
     def _group(self, gens):
-        group = _closure(gens)
-        if len(group) > MAX_GROUP:  # inexact generators: keep those that hold on their own
-            group = [np.eye(3)] + [_orthonormal(g) for g in gens]
-        group = [R for R in group[1:] if self.is_sym(R)]
-        return group, _group_kind(group), None, False
+        group = self._build(gens, check=True)
+        return group[1:], _group_kind(group[1:]), None, False
+
+    def _build(self, gens, check: bool) -> list[np.ndarray]:
+        """The group of ``gens`` (identity first), built one generator at a time, best first: the
+        generators are ordered by rotation order (highest first), then by fit; one whose axis lies
+        within :data:`MERGE_AXIS_DEG` of a kept generator's is dropped (two estimates of one axis, which
+        would generate small spurious rotations), and so is one whose group overflows or (``check``)
+        gives a member that is no symmetry. What is kept is always a closed group."""
+        scored = []
+        for G in gens:
+            G = _orthonormal(G)
+            order = _rotation_order(G)
+            fit = self.excess(G)[0] if check else 0.0
+            scored.append((-order, fit, G))
+        scored.sort(key=lambda x: (x[0], x[1]))
+        kept_axes: list[np.ndarray] = []
+        kept: list[np.ndarray] = []
+        group = [np.eye(3)]
+        for _, _, G in scored:
+            a = _rot_axis(G)
+            if any(abs(float(a @ k)) > math.cos(math.radians(MERGE_AXIS_DEG)) for k in kept_axes):
+                continue
+            trial = _closure(kept + [G])
+            if len(trial) > MAX_GROUP:
+                continue
+            if check:
+                new = [R for R in trial[1:] if not _contains(group, R)]
+                if not all(self.is_sym(R) for R in new):
+                    continue
+            kept.append(G)
+            kept_axes.append(a)
+            group = trial
+        return group
 
     def _continuous_perp(self, a) -> bool:
         u, _ = _perpendicular(a)
@@ -290,6 +319,20 @@ def _dedupe_axes(axes) -> list[np.ndarray]:
         if all(abs(float(a @ o)) < math.cos(math.radians(2)) for o in out):
             out.append(a)
     return out
+
+
+def _rotation_order(R: np.ndarray) -> int:
+    """The smallest n <= :data:`MAX_FOLD` with R^n = identity, from R's angle (0 when none)."""
+    ang = math.acos(max(-1.0, min(1.0, (float(np.trace(R)) - 1) / 2)))
+    for n in range(1, MAX_FOLD + 1):
+        k = round(ang * n / (2 * math.pi))
+        if abs(ang * n - 2 * math.pi * k) < 0.02 * n:
+            return n
+    return 0
+
+
+def _contains(group: list[np.ndarray], R: np.ndarray) -> bool:
+    return any(float(np.abs(G - R).max()) < 0.02 for G in group)
 
 
 def _orthonormal(R: np.ndarray) -> np.ndarray:

@@ -137,3 +137,44 @@ def test_a_100k_face_mesh_is_fast(tmp_path, capsys):
     with capsys.disabled():
         print(f"\n  symmetry detection of {len(tm.faces):,} faces: {dt:.2f} s ({s.kind})")
     assert s.kind == "D6" and dt < 10.0
+
+
+def _random_placements(n: int, seed: int):
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix()
+        T[:3, 3] = rng.uniform(-50, 50, 3)
+        yield T
+
+
+@pytest.mark.parametrize("name", ["hexagonal prism", "cube"])
+def test_the_group_is_the_same_in_any_placement(name):
+    """A hexagonal prism's covariance is nearly isotropic (radius 10, height 15): its eigenvectors in the
+    hexagon's plane are arbitrary and pass as approximate half-turns beside the exact flips found by the
+    scan, a few degrees apart; closing them together overflowed into a wrong group ("discrete5") in 4 of
+    these 8 placements of the prism and 2 of the cube's before the near-duplicate axes were merged."""
+    make, kind, n_disc, _ = SHAPES[name]
+    for T in _random_placements(8, seed=2 if name == "cube" else 1):
+        tm = make()
+        tm.apply_transform(T)
+        s = detect_symmetries(tm)
+        assert (s.kind, len(s.discrete)) == (kind, n_disc)
+        check = _symmetry_check(tm)
+        assert all(check(np.asarray(d).reshape(4, 4)) < 0.01 for d in s.discrete)
+
+
+def test_a_100k_face_prism_in_any_placement_is_d6(tmp_path):
+    tm0 = trimesh.creation.cylinder(radius=10, height=15, sections=6)
+    while len(tm0.faces) < 90_000:  # 98,304 faces
+        tm0 = tm0.subdivide()
+    bare = np.eye(4)
+    bare[:3, :3] = R_FILE  # this placement without translation gave "discrete5" (two flips 3.6 deg apart)
+    for i, T in enumerate([bare, *_random_placements(2, seed=5)]):
+        tm = tm0.copy()
+        tm.apply_transform(T)
+        tm.export(tmp_path / f"p{i}.ply")
+        s = detect_symmetries(load_mesh(tmp_path / f"p{i}.ply", up="y"))
+        assert (s.kind, len(s.discrete)) == ("D6", 11)
