@@ -22,8 +22,13 @@ Method (:func:`detect_symmetries`):
    compared with the distances of an independent, unrotated sample (the sampling noise), in both
    directions (R and R^-1). A rotation is a symmetry when the mean distance grows by at most
    ``tolerance`` x the diameter and the tail (the mean of the farthest 1%) by at most
-   ``tail_tolerance`` x the diameter, so that a small notch breaks it.
-3. About a candidate axis: several unrelated angles (continuous), else the largest n-fold in
+   ``tail_tolerance`` x the diameter, so that a small notch breaks it; and the tail may not be
+   concentrated: a tail growth above 0.8% of the diameter and more than 9 times the mean growth is a
+   small part that the rotation does not map onto itself (a bowl's toppings, a plug's pins, a column's
+   capital), where an evenly spread growth (tessellation, an eggbox's cells) is tolerated.
+3. About a candidate axis: several unrelated angles (continuous; when they nearly hold, also about the
+   line re-fitted within 3 degrees and 3% of the diameter of it, whose point becomes the offset: a label
+   on one side of a bottle moves the centroid off the axis), else the largest n-fold in
    2..12; half-turn flips about perpendicular axes are searched by a scan of the angle in the plane
    (refined), when the plane's two eigenvalues are equal.
 4. The found rotations are closed into a group (at most 60 members: the icosahedron's) one generator at a
@@ -46,6 +51,9 @@ import numpy as np
 
 DEFAULT_TOLERANCE = 0.006  # mean-distance growth, share of the diameter
 DEFAULT_TAIL_TOLERANCE = 0.033  # growth of the mean of the farthest 1% of the points, share of the diameter
+CONCENTRATION = 9.0  # a tail growth above this many times the mean growth is a local part that breaks the symmetry
+CONCENTRATION_FLOOR = 0.008  # ... when the tail grows by more than this share of the diameter
+MEAN_FLOOR = 1e-4  # the mean growth counted in that ratio is at least this share of the diameter
 N_QUERY = 2500  # points rotated per test
 N_REFERENCE = 25000  # points of the KD-tree the rotated points are matched against
 MAX_FOLD = 12

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from .symmetry import (CONTINUOUS_ANGLES_DEG, DEFAULT_TAIL_TOLERANCE, DEFAULT_TOLERANCE, EIG_TOL, MAX_FOLD, MAX_GROUP,
-                       MERGE_AXIS_DEG, N_QUERY, N_REFERENCE, Symmetries, fibonacci_sphere)
+from .symmetry import (CONCENTRATION, CONCENTRATION_FLOOR, CONTINUOUS_ANGLES_DEG, DEFAULT_TAIL_TOLERANCE, DEFAULT_TOLERANCE, EIG_TOL, MAX_FOLD, MAX_GROUP,
+                       MERGE_AXIS_DEG, MEAN_FLOOR, N_QUERY, N_REFERENCE, Symmetries, fibonacci_sphere)
 from .pose import axis_angle_to_rotation
 
 
@@ -34,7 +34,7 @@ def detect_symmetries(mesh, tolerance: float = DEFAULT_TOLERANCE, tail_tolerance
         tm, R_up, to_orig = mesh.trimesh, np.asarray(mesh.R_orig2canon, dtype=np.float64), mesh.norm_to_orig
     det = _Detector(tm, tolerance, tail_tolerance, seed, n_query, n_reference)
     rots, kind, cont_axis, spherical = det.run()
-    c_orig = np.asarray(to_orig(det.center[None]), dtype=np.float64)[0]
+    c_orig = np.asarray(to_orig((det.center + det.delta)[None]), dtype=np.float64)[0]
 
     def orig_rot(R):
         return R_up.T @ R @ R_up
@@ -105,13 +105,18 @@ class _Detector:
         self.cheap = self.query[:: max(1, n_query // 400)]
         d0c, _ = self.tree.query(self.base[:: max(1, n_query // 400)])
         self.cheap_base = float(d0c.mean())
+        self.delta = np.zeros(3)  # the centre the rotations are about, from the surface centroid (an axis re-fit)
+
+    def moved(self, pts, R) -> np.ndarray:
+        """``pts`` rotated by ``R`` about the current centre."""
+        return (pts - self.delta) @ R.T + self.delta
 
     # a rotation's excess distances (share of the diameter), both directions
     def excess(self, R) -> tuple[float, float]:
         self.n_tests += 1
         m, t = 0.0, 0.0
         for Rd in (R, R.T):
-            d, _ = self.tree.query(self.query @ Rd.T)
+            d, _ = self.tree.query(self.moved(self.query, Rd))
             m = max(m, (float(d.mean()) - self.base_mean) / self.diameter)
             t = max(t, (_tail(d) - self.base_tail) / self.diameter)
             if m > self.tol or t > self.tail_tol:  # fails one way: no need for the other
@@ -120,11 +125,11 @@ class _Detector:
 
     def is_sym(self, R) -> bool:
         m, t = self.excess(R)
-        return m <= self.tol and t <= self.tail_tol
+        return m <= self.tol and t <= self.tail_tol and not _concentrated(m, t)
 
     def cheap_score(self, R) -> float:
         self.n_tests += 1
-        d, _ = self.tree.query(self.cheap @ R.T)
+        d, _ = self.tree.query(self.moved(self.cheap, R))
         return (float(d.mean()) - self.cheap_base) / self.diameter
 
     def refine_axis(self, a, angle: float) -> np.ndarray:
@@ -139,7 +144,7 @@ class _Detector:
 
         def score(x):
             self.n_tests += 1
-            d, _ = self.tree.query(self.query[::4] @ _axis_angle(axis(x), angle).T)
+            d, _ = self.tree.query(self.moved(self.query[::4], _axis_angle(axis(x), angle)))
             return float(d.mean())
 
         r = minimize(score, np.zeros(2), method="Nelder-Mead",
@@ -163,9 +168,6 @@ class _Detector:
         if only2:
             R = _axis_angle(a, math.pi)
             return (2.0, [R]) if self.is_sym(R) else (1.0, [])
-        if self.cheap_score(_axis_angle(a, math.radians(CONTINUOUS_ANGLES_DEG[0]))) <= 2 * self.tol:
-            if all(self.is_sym(_axis_angle(a, math.radians(g))) for g in CONTINUOUS_ANGLES_DEG):
-                return math.inf, []
         for n in range(MAX_FOLD, 1, -1):  # the highest order that holds, every power of it checked
             R = _axis_angle(a, 2 * math.pi / n)
             if self.cheap_score(R) > 2 * self.tol:
@@ -173,6 +175,60 @@ class _Detector:
             if all(self.is_sym(_axis_angle(a, 2 * math.pi * k / n)) for k in range(1, n // 2 + 1)):
                 return float(n), [R]
         return 1.0, []
+
+    def continuous_axis(self, a) -> np.ndarray | None:
+        """The axis of a continuous symmetry near ``a`` (through the centroid, else re-fitted), or None.
+
+        The re-fit is tried when the rotations about ``a`` nearly hold: the line (direction within a few
+        degrees, through a point within a few percent of the diameter from the centroid) that fits them best
+        is tested instead, and kept with its point (:attr:`delta`). A part on one side that moves the
+        centroid without changing the shape much (a bottle's label) leaves the centroid off the axis."""
+        def holds(b) -> bool:
+            return all(self.is_sym(_axis_angle(b, math.radians(g))) for g in CONTINUOUS_ANGLES_DEG)
+
+        if self.cheap_score(_axis_angle(a, math.radians(CONTINUOUS_ANGLES_DEG[0]))) > 2 * self.tol:
+            return None
+        if holds(a):
+            return a
+        if self.cheap_score(_axis_angle(a, math.radians(CONTINUOUS_ANGLES_DEG[-1]))) > 3 * self.tol:
+            return None  # far from holding at the largest angle: no near-miss to re-fit (an offset of ~1%
+            # of the diameter gives about 2 x tol there)
+        b, delta = self.fit_axis_line(a)
+        old, self.delta = self.delta, delta
+        if holds(b):
+            return b
+        self.delta = old
+        return None
+
+    def fit_axis_line(self, a) -> tuple[np.ndarray, np.ndarray]:
+        """The line near the axis ``a`` through the centroid about which rotations by two unrelated angles
+        fit best: (direction, its point's offset from the centroid), bounded to 3 degrees and 3% of the
+        diameter."""
+        from scipy.optimize import minimize
+
+        u, v = _perpendicular(a)
+        q = self.cheap
+        tilt_max, off_max = math.tan(math.radians(3.0)), 0.03 * self.diameter
+
+        def line(x):
+            b = a + x[0] * u + x[1] * v
+            return b / np.linalg.norm(b), x[2] * u + x[3] * v
+
+        def score(x):
+            self.n_tests += 1
+            b, c = line(x)
+            penalty = max(0.0, math.hypot(x[0], x[1]) - tilt_max) + max(0.0, math.hypot(x[2], x[3]) - off_max)
+            total = 0.0
+            for g in (CONTINUOUS_ANGLES_DEG[2], 180.0):
+                d, _ = self.tree.query((q - c) @ _axis_angle(b, math.radians(g)).T + c)
+                total += float(d.mean())
+            return total + 10.0 * penalty
+
+        step = 0.01 * self.diameter
+        r = minimize(score, np.zeros(4), method="Nelder-Mead",
+                     options={"initial_simplex": np.vstack([np.zeros(4), np.diag([0.02, 0.02, step, step])]),
+                              "xatol": 1e-5, "fatol": 1e-7, "maxfev": 150})
+        return line(r.x)
 
     def flips(self, a, order: float) -> list[np.ndarray]:
         """Half-turns about axes perpendicular to ``a`` (a scan of the angle in the plane, refined)."""
@@ -229,12 +285,13 @@ class _Detector:
         axes = [V[:, i] for i in range(3)] if iso else [V[:, 2 if rel[0] < EIG_TOL else 0]]
         orders = []
         for a in axes:
-            o, g = self.axis_order(a)
-            if math.isinf(o):
-                if iso and self._continuous_perp(a):
+            b = self.continuous_axis(a)
+            if b is not None:
+                if iso and self._continuous_perp(b):
                     return [], "spherical", None, True
-                fl = self.flips(a, math.inf)
-                return fl, ("continuous+flip" if fl else "continuous"), a, False
+                fl = self.flips(b, math.inf)
+                return fl, ("continuous+flip" if fl else "continuous"), b, False
+            o, g = self.axis_order(a)
             orders.append(o)
             gens += g
         if iso:  # a cube, a tetrahedron...: axes among the dominant normals and the farthest points
@@ -292,6 +349,12 @@ class _Detector:
     def _continuous_perp(self, a) -> bool:
         u, _ = _perpendicular(a)
         return all(self.is_sym(_axis_angle(u, math.radians(g))) for g in CONTINUOUS_ANGLES_DEG[:3])
+
+
+def _concentrated(mean: float, tail: float) -> bool:
+    """A deviation held by a few points: a tail above :data:`CONCENTRATION_FLOOR` and more than
+    :data:`CONCENTRATION` times the mean (the mean counted as at least :data:`MEAN_FLOOR`)."""
+    return tail > CONCENTRATION_FLOOR and tail > CONCENTRATION * max(mean, MEAN_FLOOR)
 
 
 def _tail(d: np.ndarray) -> float:

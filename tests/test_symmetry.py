@@ -1,6 +1,7 @@
 """Symmetry detection (issue 30): procedural meshes with known groups, in any placement of the file."""
 
 import json
+import math
 import time
 
 import numpy as np
@@ -178,3 +179,71 @@ def test_a_100k_face_prism_in_any_placement_is_d6(tmp_path):
         tm.export(tmp_path / f"p{i}.ply")
         s = detect_symmetries(load_mesh(tmp_path / f"p{i}.ply", up="y"))
         assert (s.kind, len(s.discrete)) == ("D6", 11)
+
+
+def bottle(label: bool = True):
+    """A wine bottle, a 64-section revolve about z with a neck; ``label``: an open strip of a cylinder just
+    outside the glass over 120 degrees (as Sweet Home 3D's wine bottle has), whose area moves the surface
+    centroid 1.5% of the diameter off the axis and tilts the principal axis by 1 degree."""
+    prof = np.array([[0, 0], [1.0, 0], [1.0, 3.0], [0.9, 3.4], [0.35, 4.0], [0.3, 5.2], [0.33, 5.3], [0, 5.3]])
+    tm = trimesh.creation.revolve(prof, sections=64)
+    if not label:
+        return tm
+    th = np.linspace(-np.pi / 3, np.pi / 3, 9)
+    V = np.array([[1.01 * np.cos(t), 1.01 * np.sin(t), z] for t in th for z in (0.8, 2.4)])
+    F = [[2 * i, 2 * i + 2, 2 * i + 1] for i in range(8)] + [[2 * i + 1, 2 * i + 2, 2 * i + 3] for i in range(8)]
+    return trimesh.util.concatenate([tm, trimesh.Trimesh(V, F, process=False)])
+
+
+def column(capital=(2.4, 2.4)):
+    """A porch column: a tall round shaft on a square plinth under a box capital (square: C4; wider than the
+    plinth one way, like an Ionic capital's volutes: C2)."""
+    shaft = trimesh.creation.cylinder(radius=0.8, height=10, sections=64)
+    base = trimesh.creation.box([2.2, 2.2, 0.5]).apply_translation([0, 0, -5.25])
+    cap = trimesh.creation.box([capital[0], capital[1], 0.8]).apply_translation([0, 0, 5.4])
+    return trimesh.util.concatenate([shaft, base, cap])
+
+
+@pytest.mark.parametrize("placed", [False, True], ids=["aligned", "placed"])
+def test_a_labelled_bottle_is_round(tmp_path, placed):
+    """About the centroid's axis the rotations fail (C7 was found on the real bottle); the axis re-fitted
+    near it holds, and the symmetry is given about that line."""
+    mesh, tm = _load(tmp_path, bottle(), placed)
+    s = detect_symmetries(mesh)
+    assert (s.kind, len(s.discrete), len(s.continuous)) == ("continuous", 0, 1)  # the neck: no flip
+    axis, offset = np.asarray(s.continuous[0]["axis"]), np.asarray(s.continuous[0]["offset"])
+    true_axis, origin = (R_FILE[:, 2], T_FILE[:3, 3]) if placed else (np.array([0, 0, 1.0]), np.zeros(3))
+    assert abs(axis @ true_axis) > math.cos(math.radians(0.3))
+    off = offset - origin
+    assert np.linalg.norm(off - (off @ true_axis) * true_axis) < 0.01  # on the glass's axis (radius 1)
+    centroid = (tm.area_faces[:, None] * tm.triangles_center).sum(axis=0) / tm.area
+    assert np.linalg.norm(np.cross(centroid - origin, true_axis)) > 0.05  # ... which the surface centroid is not on
+
+
+@pytest.mark.parametrize("capital, kind", [((2.4, 2.4), "C4"), ((3.2, 1.8), "C2")])
+def test_a_column_is_not_round_for_its_capital(tmp_path, capital, kind):
+    """The capital is a small part of a tall column: its corners' deviation under a rotation about the shaft
+    is held by a few points (the mean barely grows), which the concentration rule catches: the square one
+    was found continuous."""
+    mesh, _ = _load(tmp_path, column(capital), True)
+    s = detect_symmetries(mesh)
+    assert s.kind == kind and not s.continuous
+
+
+def bowl(toppings=()):
+    """A 64-section bowl (a revolve) with small boxes lying in it off the axis (Sweet Home 3D's bowl with salad
+    was found continuous for its toppings)."""
+    prof = np.array([[0, 0], [1.5, 0], [3.0, 0.6], [4.0, 2.0], [3.9, 2.05], [2.9, 0.7], [1.5, 0.1], [0, 0.1]])
+    parts = [trimesh.creation.revolve(prof, sections=64)]
+    parts += [trimesh.creation.box(size).apply_translation(at) for size, at in toppings]
+    return trimesh.util.concatenate(parts)
+
+
+@pytest.mark.parametrize("n_toppings", [0, 1, 2, 3])
+def test_small_parts_off_the_axis_break_a_round_symmetry(tmp_path, n_toppings):
+    """Their deviation stays within the mean and tail tolerances (a bowl 8 wide, boxes under 1): the old rule
+    found 1 and 2 toppings continuous, 3 C3; the tail held by a few points, many times the mean, breaks it."""
+    toppings = [([0.8, 0.5, 0.3], [1.2, 0.3, 0.3]), ([0.5, 0.9, 0.3], [-0.6, -1.4, 0.35]),
+                ([0.6, 0.6, 0.4], [-1.0, 1.0, 0.4])][:n_toppings]
+    s = detect_symmetries(_load(tmp_path, bowl(toppings), True)[0])
+    assert s.kind == ("continuous" if n_toppings == 0 else "none")
