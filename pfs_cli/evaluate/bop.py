@@ -46,6 +46,7 @@ def _estimate_fields(est) -> tuple[np.ndarray, np.ndarray | None, dict]:
         "confidence": dict(est.confidence) or None,
         "confidence_features": getattr(est, "confidence_features", None),
         "t_source": est.t_note,
+        "translation": getattr(est, "translation", None),
     }
     return R_orig2cam, t_orig2cam, extra
 
@@ -70,6 +71,8 @@ def _summaries(records: list[dict], objects: dict[int, BopObject], eval_ids: lis
     add = [r["errors"]["add"] if r["errors"]["add"] is not None else math.nan for r in records]
     diam = [objects[r["obj_id"]].diameter for r in records]
     out = ev.summarize(rot, add, diam)
+    add_box = [r["errors"].get("add_box") for r in records]
+    out["add_01d_box"] = ev.add_accuracy_pct([math.nan if a is None else a for a in add_box], diam)
     out.update(confidence_metrics([_overall(r) for r in records], rot))
     per = {}
     for o in eval_ids:
@@ -81,6 +84,8 @@ def _summaries(records: list[dict], objects: dict[int, BopObject], eval_ids: lis
         )
         c = confidence_metrics([_overall(r) for r in rs], [r["errors"]["rot_deg"] for r in rs])
         s.update({k: c[k] for k in ("confidence_auroc", "ece")})
+        s["add_01d_box"] = ev.add_accuracy_pct([math.nan if r["errors"].get("add_box") is None else r["errors"]["add_box"]
+                                                for r in rs], objects[o].diameter)
         s["symmetric"] = objects[o].symmetric
         s["add_metric"] = "ADD-S" if objects[o].symmetric else "ADD"
         s["symmetry_source"] = objects[o].symmetry_source
@@ -180,12 +185,12 @@ def _score(inst: BopInstance, obj: BopObject, points: np.ndarray, est, intr, gt_
     """The record of one instance: ids, box, ground truth, prediction and errors (JSON-ready)."""
     R_orig2cam, t_orig2cam, extra = _estimate_fields(est)
     rot_plain = ev.rotation_error_deg(R_orig2cam, inst.R_orig2cam)
-    if obj.symmetric:
-        rot = ev.symmetric_rotation_error_deg(R_orig2cam, inst.R_orig2cam, obj.symmetries)
-        add = ev.adds_error(R_orig2cam, t_orig2cam, inst.R_orig2cam, inst.t_orig2cam, points)
-    else:
-        rot = rot_plain
-        add = ev.add_error(R_orig2cam, t_orig2cam, inst.R_orig2cam, inst.t_orig2cam, points)
+    rot = ev.symmetric_rotation_error_deg(R_orig2cam, inst.R_orig2cam, obj.symmetries) if obj.symmetric else rot_plain
+    add_fn = ev.adds_error if obj.symmetric else ev.add_error
+    add = add_fn(R_orig2cam, t_orig2cam, inst.R_orig2cam, inst.t_orig2cam, points)
+    # the box's translation before its refinement (pfs_cli.predict.translation): ADD(-S) with and without it
+    t_box = (extra["translation"] or {}).get("t_obj2cam_box")
+    add_box = add if t_box is None else add_fn(R_orig2cam, np.asarray(t_box), inst.R_orig2cam, inst.t_orig2cam, points)
     return {
         "key": inst.key,
         "scene_id": inst.scene_id,
@@ -206,6 +211,7 @@ def _score(inst: BopInstance, obj: BopObject, points: np.ndarray, est, intr, gt_
             "add": add if math.isfinite(add) else None,
             "add_metric": "ADD-S" if obj.symmetric else "ADD",
             "add_ok": bool(math.isfinite(add) and add < ev.ADD_DIAMETER_FRACTION * obj.diameter),
+            "add_box": add_box if math.isfinite(add_box) else None,
             "t_err": ev.translation_error(t_orig2cam, inst.t_orig2cam),
         },
     }

@@ -121,6 +121,8 @@ def markdown_report(summary: dict) -> str:
         ("MedErr (deg, lower is better)", "median_err_deg", 1),
         ("ADD(-S)-0.1d (%, higher is better)", "add_01d", 1),
     ]
+    if any(s.get("add_01d_box") is not None for _, s in _methods(summary)):
+        tables.append(("ADD(-S)-0.1d with the box's translation, before its refinement (%)", "add_01d_box", 1))
     for title, key, digits in tables:
         lines += ["", f"## {title}", "", "| method | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
         if key == "acc_pi6":

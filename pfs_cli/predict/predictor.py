@@ -28,6 +28,7 @@ from ..views import tta_grid_step_deg
 from .confidence import answer_features, moved_deg
 from .refine import ALTERNATIVES_CONSIDERED, RefineConfig, Refiner, can_refine, distance_from_box
 from .symmetric import Quotient, record_symmetry
+from .translation import TranslationConfig, refine_estimate_translation
 
 
 @dataclass
@@ -51,6 +52,7 @@ class PoseEstimate:
     refinement: dict | None = None
     symmetry: dict | None = None  # the shape's symmetry (the record's; pfs_cli.predict.symmetric), None: none
     confidence_features: dict | None = None  # what confidence["overall"] was computed from (pfs_cli.predict.confidence)
+    translation: dict | None = None  # the translation's refinement (pfs_cli.predict.translation), None: not run
 
 
 class Predictor:
@@ -108,6 +110,9 @@ class Predictor:
         self.refine_config = RefineConfig.from_dict(lw.manifest.get("refine"),
                                                     f"{lw.path.with_suffix('.json')}" if lw.path else "manifest")
         self._refiner = None
+        # the translation's refinement after the rotation's (pfs_cli.predict.translation): with the refinement,
+        # for photos with intrinsics; off, the box's fit stands
+        self.refine_translation, self.translation_config = self.refine, TranslationConfig()
         self.load_seconds = time.perf_counter() - t0
 
     @property
@@ -319,9 +324,19 @@ class Predictor:
         results = []
         for s in range(0, len(images), self.batch_size):
             x = self.crops(images[s : s + self.batch_size], bboxes_xywh[s : s + self.batch_size]).to(self.device)
-            results += self._predict_batch(x, feats, transforms, [embedding] * len(x), bboxes_xywh[s : s + len(x)],
-                                           intrinsics[s : s + len(x)], top_k)
+            part = self._predict_batch(x, feats, transforms, [embedding] * len(x), bboxes_xywh[s : s + len(x)],
+                                       intrinsics[s : s + len(x)], top_k)
+            for im, est, intr in zip(images[s : s + len(x)], part, intrinsics[s : s + len(x)]):
+                self._refine_translation(im, est, embedding, intr)
+            results += part
         return results
+
+    def _refine_translation(self, image, est: PoseEstimate, emb: ShapeEmbedding, intr) -> None:
+        """The box's translation of ``est`` refined in place on its photo (pfs_cli.predict.translation)."""
+        mesh = self.mesh_for(emb) if self.refine_translation and est.t_norm2cam is not None and intr else None
+        if mesh is not None:
+            refine_estimate_translation(est, image, mesh.simplified(), emb.mesh_frame, intr, self.renderer,
+                                        self.translation_config)
 
     def predict_crops(self, crops, embeddings, top_k: int = 3) -> list[PoseEstimate]:
         """Predict crops that are already the network's input (float tensor [B, 3, S, S] in [0, 1], S the
