@@ -208,6 +208,26 @@ def test_add_with_a_known_translation_offset(tiny, tmp_path):
     assert s["add_01d"] == 0.0 and s["acc_pi6"] == 100.0
 
 
+def test_add_with_and_without_the_translation_refinement_in_one_run(tiny, tmp_path):
+    """A record whose translation was refined carries the box's fit (translation.t_obj2cam_box): the summary scores
+    both (add_01d, add_01d_box); without a refinement add_01d_box is null."""
+
+    class Refined(OraclePredictor):
+        def predict(self, *a, **k):
+            out = super().predict(*a, **k)
+            for est in out:  # the exact pose, "refined" from a box fit a metre off
+                est.translation = {"source": "edges", "t_obj2cam_box": (np.asarray(est.t_orig2cam) + [1000.0, 0, 0]).tolist()}
+            return out
+
+    s = run_bop_eval(tiny.root, Refined(tiny.root), out_dir=tmp_path)
+    assert s["add_01d"] == 100.0 and s["add_01d_box"] == 0.0
+    assert all(p["add_01d_box"] == 0.0 for p in s["per_object"].values())
+    r = load_report(tmp_path)["instances"][0]
+    assert r["errors"]["add_box"] > r["errors"]["add"]
+    plain = run_bop_eval(tiny.root, OraclePredictor(tiny.root))
+    assert plain["add_01d_box"] is None and plain["add_01d"] == 100.0
+
+
 def test_missing_translation_counts_as_add_failure(tiny):
     s = run_bop_eval(tiny.root, OraclePredictor(tiny.root, no_translation=True))
     assert s["add_01d"] == 0.0 and s["n_no_translation"] == 7 and s["median_add"] is None

@@ -95,6 +95,25 @@ def test_intrinsics_give_an_egocentric_pose_that_fills_the_box(weights, horse_pa
     assert np.hypot(w, h) == pytest.approx(np.hypot(gt["bbox"][2], gt["bbox"][3]), rel=0.03)
 
 
+def test_refine_translation_starts_from_the_box_fit_and_says_what_it_did(weights, horse_path):
+    gt = json.loads((PHOTOS / "horse_02.json").read_text())
+    k = gt["intrinsics"]
+    args = ("predict", PHOTOS / "horse_02.jpg", horse_path, "--weights", weights["a"], "--json", "--no-overlay",
+            "--bbox", ",".join(map(str, gt["bbox"])), "--intrinsics", f"{k['fx']},{k['fy']},{k['cx']},{k['cy']}")
+    plain = json.loads(run(*args).stdout)
+    res = run(*args, "--refine-translation")
+    assert res.exit_code == 0, res.output
+    rec = json.loads(res.stdout)
+    jsonschema.validate(rec, SCHEMA)
+    assert plain["translation"] is None  # off by default
+    tr = rec["translation"]
+    assert tr["source"] in ("edges", "box") and tr["kept"] == (tr["source"] == "edges")
+    assert np.allclose(tr["t_obj2cam_box"], plain["t_obj2cam"])  # it starts from the box's fit
+    assert np.allclose(rec["R_obj2cam"], plain["R_obj2cam"])  # and leaves the rotation alone
+    moved = not np.allclose(rec["t_obj2cam"], plain["t_obj2cam"])
+    assert moved == tr["kept"] and (tr["edge_score"] > tr["box_edge_score"]) == tr["kept"]
+
+
 def test_embedding_file_gives_the_same_result_as_the_mesh(tmp_path, weights, horse_path):
     emb = tmp_path / "horse.npz"
     res = run("embed-shape", horse_path, "--out", emb, "--weights", weights["a"], "--json")

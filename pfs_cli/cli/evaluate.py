@@ -14,6 +14,7 @@ from .options import (
     Bf16Opt,
     JsonOpt,
     RefineOpt,
+    RefineTranslationOpt,
     TtaOpt,
     TtaPassesOpt,
     WeightsOpt,
@@ -45,6 +46,7 @@ def eval_bop_cmd(
     tta: TtaOpt = True,
     tta_passes: TtaPassesOpt = 8,
     refine: RefineOpt = True,
+    refine_translation: RefineTranslationOpt = False,
     symmetry: Annotated[str, typer.Option("--symmetry", help="Symmetric objects: auto (the dataset's models_info.json "
                                           "symmetries where given, else the ones detected in the mesh), none (plain "
                                           "error, ADD), or a models_info-like JSON FILE {obj_id: {symmetries_continuous, "
@@ -70,7 +72,8 @@ def eval_bop_cmd(
         from ..io import check_output_dir
 
         check_output_dir(out, "--out")
-    predictor = make_predictor(weights, bf16, tta=tta, tta_passes=tta_passes, refine=refine)
+    predictor = make_predictor(weights, bf16, tta=tta, tta_passes=tta_passes, refine=refine,
+                               refine_translation=refine_translation)
     extra = None
     if baseline_weights:
         extra = {"baseline": make_predictor(baseline_weights, bf16, tta=tta, tta_passes=tta_passes, refine=refine)}

@@ -92,11 +92,18 @@ def check_tta_passes(tta_passes: int) -> None:
         raise PfsError(f"--tta-passes {tta_passes}: must be one of {', '.join(map(str, TTA_PASS_COUNTS))}")
 
 
-def make_predictor(weights, bf16, batch_size=32, tta=True, tta_passes=8, refine=True):
+RefineTranslationOpt = Annotated[bool, typer.Option(
+    "--refine-translation/--no-refine-translation", help="With intrinsics: after the rotation, slide and scale the "
+    "mesh's outline over the photo's edges to refine the box's translation (record: translation). Off by default: it "
+    "helps when the rotation is right, not yet on average (benchmarks/trials.md); about 0.4 s a photo.")]
+
+
+def make_predictor(weights, bf16, batch_size=32, tta=True, tta_passes=8, refine=True, refine_translation=False):
     from ..predict import Predictor
 
     check_tta_passes(tta_passes)
-    p = Predictor(weights, bf16=bf16, batch_size=batch_size, tta=tta_passes if tta else False, refine=refine)
+    p = Predictor(weights, bf16=bf16, batch_size=batch_size, tta=tta_passes if tta else False, refine=refine,
+                  refine_translation=refine_translation)
     warn_if_untrained(p)
     return p
 

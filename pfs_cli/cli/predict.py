@@ -14,6 +14,7 @@ from .options import (
     Bf16Opt,
     JsonOpt,
     RefineOpt,
+    RefineTranslationOpt,
     SymmetryOpt,
     TtaOpt,
     TtaPassesOpt,
@@ -53,6 +54,7 @@ def predict_cmd(
     tta: TtaOpt = True,
     tta_passes: TtaPassesOpt = 8,
     refine: RefineOpt = True,
+    refine_translation: RefineTranslationOpt = False,
     symmetry: SymmetryOpt = "auto",
     min_confidence: Annotated[Optional[float], typer.Option(
         "--min-confidence", min=0.0, max=1.0,
@@ -110,6 +112,7 @@ def predict_cmd(
     sym_mode = symmetry_option(symmetry)
     emb = load_embedding(shape) if is_embedding_path(shape) else None  # a bad file is refused before the weights load
     estimator = PoseEstimator(weights, tta=tta, tta_passes=tta_passes, refine=refine, bf16=bf16, batch_size=batch_size,
+                              refine_translation=refine_translation,
                               symmetry=sym_mode, detect="auto" if detect is None else "on" if detect else "off")
     warn_if_untrained(estimator.predictor)
     opened = estimator.open_shape(shape, up=up, embedding=emb)

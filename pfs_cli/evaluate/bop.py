@@ -66,13 +66,19 @@ def _overall(record: dict):
     return (record["pred"].get("confidence") or {}).get("overall")
 
 
+def _add_pct_box(records: list[dict], diameters) -> float:
+    """ADD(-S)-0.1d (%) of the box's translations, before their refinement (records' ``errors.add_box``)."""
+    return ev.add_accuracy_pct([math.nan if r["errors"]["add_box"] is None else r["errors"]["add_box"] for r in records],
+                               diameters)
+
+
 def _summaries(records: list[dict], objects: dict[int, BopObject], eval_ids: list[int], detected: dict) -> dict:
     rot = [r["errors"]["rot_deg"] for r in records]
     add = [r["errors"]["add"] if r["errors"]["add"] is not None else math.nan for r in records]
     diam = [objects[r["obj_id"]].diameter for r in records]
     out = ev.summarize(rot, add, diam)
-    add_box = [r["errors"].get("add_box") for r in records]
-    out["add_01d_box"] = ev.add_accuracy_pct([math.nan if a is None else a for a in add_box], diam)
+    refined_t = any((r["pred"].get("translation") or {}).get("t_obj2cam_box") is not None for r in records)
+    out["add_01d_box"] = _add_pct_box(records, diam) if refined_t else None  # --refine-translation: ADD without it
     out.update(confidence_metrics([_overall(r) for r in records], rot))
     per = {}
     for o in eval_ids:
@@ -84,8 +90,7 @@ def _summaries(records: list[dict], objects: dict[int, BopObject], eval_ids: lis
         )
         c = confidence_metrics([_overall(r) for r in rs], [r["errors"]["rot_deg"] for r in rs])
         s.update({k: c[k] for k in ("confidence_auroc", "ece")})
-        s["add_01d_box"] = ev.add_accuracy_pct([math.nan if r["errors"].get("add_box") is None else r["errors"]["add_box"]
-                                                for r in rs], objects[o].diameter)
+        s["add_01d_box"] = _add_pct_box(rs, objects[o].diameter) if refined_t else None
         s["symmetric"] = objects[o].symmetric
         s["add_metric"] = "ADD-S" if objects[o].symmetric else "ADD"
         s["symmetry_source"] = objects[o].symmetry_source

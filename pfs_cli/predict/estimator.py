@@ -98,14 +98,17 @@ class PoseEstimator:
     """Weights loaded once; :meth:`shape` opens a mesh or embedding; :meth:`estimate` gives records.
 
     Options as the CLI's: ``tta`` / ``tta_passes`` (test-time passes over shifted and mirrored copies
-    of the shape), ``refine`` (render-and-compare), ``bf16`` (autocast, fast only with AMX),
+    of the shape), ``refine`` (render-and-compare), ``refine_translation``
+    (the box's translation refined on the photo's edges, pfs_cli.predict.translation; off by default), ``bf16``
+    (autocast, fast only with AMX),
     ``symmetry`` (``"auto"``: detect the mesh's symmetry, or use the one an embedding holds; ``"none"``;
     a path to a JSON with BOP's two symmetry keys; or a :class:`pfs_cli.symmetry.Symmetries`):
     a symmetric shape's records report one canonical member of the class (docs/OUTPUT.md).
     """
 
     def __init__(self, weights: str | None = None, *, tta: bool = True, tta_passes: int = 8, refine: bool = True,
-                 bf16: bool = False, batch_size: int = 32, device: str = "cpu", symmetry="auto", detect: str = "auto"):
+                 bf16: bool = False, batch_size: int = 32, device: str = "cpu", symmetry="auto", detect: str = "auto",
+                 refine_translation: bool = False):
         from ..model.decode import TTA_PASS_COUNTS
         from .predictor import Predictor
 
@@ -118,7 +121,8 @@ class PoseEstimator:
 
         self.symmetry = symmetry if isinstance(symmetry, Symmetries) else parse_mode(symmetry)
         self.predictor = Predictor(weights, device=device, bf16=bf16, batch_size=batch_size,
-                                   tta=tta_passes if tta else False, refine=refine)
+                                   tta=tta_passes if tta else False, refine=refine,
+                                   refine_translation=refine_translation)
         from .localise import DETECT_MODES
 
         if detect not in DETECT_MODES:

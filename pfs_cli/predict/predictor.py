@@ -59,7 +59,8 @@ class Predictor:
     """Weights loaded once; ``embed_mesh`` then ``predict`` as often as needed."""
 
     def __init__(self, weights=None, device: str = "cpu", bf16: bool = False, batch_size: int = 32,
-                 tta: bool | int | tuple | list = True, refine: bool = True, channels_last: bool = True):
+                 tta: bool | int | tuple | list = True, refine: bool = True, channels_last: bool = True,
+                 refine_translation: bool = False):
         """``weights``: a name or path (:func:`pfs_cli.weights.load_weights`), or an in-memory PoseNet (tests,
         benchmarks: no file, no comparator; put in eval mode, and with ``channels_last`` in that format, in place).
         ``channels_last``: run the networks in that memory format (faster convolutions on CPU); the results
@@ -110,9 +111,9 @@ class Predictor:
         self.refine_config = RefineConfig.from_dict(lw.manifest.get("refine"),
                                                     f"{lw.path.with_suffix('.json')}" if lw.path else "manifest")
         self._refiner = None
-        # the translation's refinement after the rotation's (pfs_cli.predict.translation): with the refinement,
-        # for photos with intrinsics; off, the box's fit stands
-        self.refine_translation, self.translation_config = self.refine, TranslationConfig()
+        # the translation's refinement after the rotation's (pfs_cli.predict.translation), for photos with
+        # intrinsics: opt-in (it helps when the rotation is right; benchmarks/trials.md); off, the box's fit stands
+        self.refine_translation, self.translation_config = bool(refine_translation), TranslationConfig()
         self.load_seconds = time.perf_counter() - t0
 
     @property

@@ -64,13 +64,20 @@ class TranslationResult:
 
 
 def _bilinear(a: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    H, W = a.shape
-    u = np.clip(u, 0.0, W - 1.001)
-    v = np.clip(v, 0.0, H - 1.001)
+    """``a`` [H, W, K] sampled at (u, v) (any equal shapes S) -> [*S, K]."""
+    H, W = a.shape[:2]
+    u = np.clip(u, 0.0, W - 1.001).astype(np.float32)
+    v = np.clip(v, 0.0, H - 1.001).astype(np.float32)
     u0, v0 = u.astype(np.int64), v.astype(np.int64)
-    fu, fv = u - u0, v - v0
+    fu, fv = (u - u0)[..., None], (v - v0)[..., None]
     return ((a[v0, u0] * (1 - fu) + a[v0, u0 + 1] * fu) * (1 - fv)
             + (a[v0 + 1, u0] * (1 - fu) + a[v0 + 1, u0 + 1] * fu) * fv)
+
+
+def _nearest(a: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``a`` [H, W, K] at the pixels nearest (u, v) -> [*S, K] (for a photo blurred wider than a pixel)."""
+    H, W = a.shape[:2]
+    return a[np.clip(np.rint(v), 0, H - 1).astype(np.int64), np.clip(np.rint(u), 0, W - 1).astype(np.int64)]
 
 
 def _gradients(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -130,19 +137,20 @@ def refine_translation(image, mesh, R_norm2cam: np.ndarray, t_norm2cam: np.ndarr
     if contour is None:
         return unchanged
     pts, normals = contour
-    channels = _crop_channels(image, ct, size, cfg.colour)
+    channels = [c.astype(np.float32) for c in _crop_channels(image, ct, size, cfg.colour)]
     centre = project_points(np.zeros((1, 3)), R_norm2cam, t0, intr.K)[0]
     rel = pts - centre
     sig_s, sig_d = cfg.sigma_scale, cfg.sigma_shift_frac * size
 
-    def totals(cands: np.ndarray, blur_px: float) -> tuple[np.ndarray, np.ndarray]:
+    def totals(cands: np.ndarray, blur_px: float, sample=_bilinear) -> tuple[np.ndarray, np.ndarray]:
         """cands [C, 3] of (s, dx, dy) -> (edge score - prior, edge score in 0..1), the photo blurred ``blur_px``."""
-        grads = [_gradients(_blurred(c, blur_px)) for c in channels]
-        cap = float(np.percentile(np.sqrt(sum(gx**2 + gy**2 for gx, gy in grads)), cfg.edge_quantile)) + 1e-6
-        u = centre[0] + cands[:, :1] * rel[None, :, 0] + cands[:, 1:2]
-        v = centre[1] + cands[:, :1] * rel[None, :, 1] + cands[:, 2:3]
-        g = np.sqrt(sum((_bilinear(gx, u, v) * normals[None, :, 0] + _bilinear(gy, u, v) * normals[None, :, 1]) ** 2
-                        for gx, gy in grads))
+        grads = np.stack([g for c in channels for g in _gradients(_blurred(c, blur_px))], axis=-1)  # [H, W, 2K]
+        cap = float(np.percentile(np.sqrt((grads**2).sum(axis=-1)), cfg.edge_quantile)) + 1e-6
+        r, n = rel, normals
+        u = centre[0] + cands[:, :1] * r[None, :, 0] + cands[:, 1:2]
+        v = centre[1] + cands[:, :1] * r[None, :, 1] + cands[:, 2:3]
+        at = sample(grads, u, v)  # [C, P, 2K]: (gx, gy) per channel
+        g = np.sqrt(((at[..., 0::2] * n[None, :, :1] + at[..., 1::2] * n[None, :, 1:]) ** 2).sum(axis=-1))
         e = (g / (g + cap)).mean(axis=1)
         prior = ((cands[:, 0] - 1.0) / sig_s) ** 2 + (cands[:, 1] ** 2 + cands[:, 2] ** 2) / sig_d**2
         return e - cfg.prior_weight * prior, e
@@ -156,7 +164,7 @@ def refine_translation(image, mesh, R_norm2cam: np.ndarray, t_norm2cam: np.ndarr
     # coarse to fine: the photo blurred wider for the coarse grid (its edges reach the grid's steps), then sharp
     d_max = cfg.max_shift_frac * size
     coarse = grid(1.0, (0.0, 0.0), cfg.max_scale, 0.01, d_max, max(d_max / 5.0, 0.5))
-    tot, _ = totals(coarse, 3.0 * cfg.blur_px)
+    tot, _ = totals(coarse, 3.0 * cfg.blur_px, _nearest)
     s0, dx0, dy0 = coarse[int(np.argmax(tot))]
     fine = grid(s0, (dx0, dy0), 0.01, 0.0025, max(d_max / 5.0, 0.5), max(d_max / 20.0, 0.25))
     fine = np.concatenate([fine, [[1.0, 0.0, 0.0]]])
