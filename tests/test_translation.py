@@ -59,6 +59,19 @@ def test_a_photo_without_edges_keeps_the_box_fit(renderer, horse_path):
     assert not r.kept and np.array_equal(r.t_norm2cam, t)
 
 
+def test_the_photo_border_is_not_an_edge(renderer, horse_path):
+    """A box at the photo's corner: the crop around it leaves the photo, and the fill there is no outline to snap to."""
+    mesh = load_mesh(horse_path).simplified()
+    R = viewpoint_to_rotation(Viewpoint(30, 20, 0))
+    t = np.array([0.0, 0.0, 9.0])
+    box = mask_to_bbox(renderer.render(mesh, R, t, INTR, depth_only=True).mask)
+    # the same flat grey photo, cut so that the object's box touches its top-left corner
+    flat = Image.new("RGB", (640 - int(box[0]) + 2, 480 - int(box[1]) + 2), (128, 128, 128))
+    intr = Intrinsics(INTR.fx, INTR.fy, INTR.cx - box[0] + 2, INTR.cy - box[1] + 2, flat.width, flat.height)
+    r = refine_translation(flat, mesh, R, t, intr, renderer, (2, 2, box[2], box[3]))
+    assert not r.kept and r.score == 0.0 and np.array_equal(r.t_norm2cam, t)
+
+
 def test_contour_points_lie_on_the_outline_with_outward_normals():
     mask = np.zeros((64, 64), bool)
     mask[16:48, 20:44] = True

@@ -96,15 +96,18 @@ def _blurred(a: np.ndarray, sigma: float = 1.0) -> np.ndarray:
     return sum(k[i] * p[i : i + a.shape[0]] for i in range(2 * r + 1))
 
 
-def _crop_channels(image, ct, size: int, colour: bool) -> list[np.ndarray]:
-    """The crop of the photo (RGB channels, or grey), each [size, size] in 0..1."""
+def _crop_channels(image, ct, size: int, colour: bool) -> tuple[list[np.ndarray], np.ndarray]:
+    """The crop of the photo (RGB channels, or grey), each [size, size] in 0..1, and where the crop lies inside the
+    photo (bool [size, size], a few pixels in from its border: the fill outside is not an edge of the scene)."""
     from PIL import Image
 
     s = ct.scale
-    crop = image.convert("RGB" if colour else "L").transform(
-        (size, size), Image.AFFINE, (1 / s, 0, -ct.offset_u / s, 0, 1 / s, -ct.offset_v / s), resample=Image.BILINEAR)
+    data = (1 / s, 0, -ct.offset_u / s, 0, 1 / s, -ct.offset_v / s)
+    crop = image.convert("RGB" if colour else "L").transform((size, size), Image.AFFINE, data, resample=Image.BILINEAR)
+    inside = Image.new("L", image.size, 255).transform((size, size), Image.AFFINE, data, resample=Image.NEAREST)
     a = np.asarray(crop, dtype=np.float32) / 255.0
-    return [a[..., c] for c in range(3)] if colour else [a]
+    valid = _blurred(np.asarray(inside, dtype=np.float32) / 255.0, 3.0) > 0.999
+    return ([a[..., c] for c in range(3)] if colour else [a]), valid
 
 
 def contour_points(mask: np.ndarray, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray] | None:
@@ -137,7 +140,7 @@ def refine_translation(image, mesh, R_norm2cam: np.ndarray, t_norm2cam: np.ndarr
     if contour is None:
         return unchanged
     pts, normals = contour
-    channels = [c.astype(np.float32) for c in _crop_channels(image, ct, size, cfg.colour)]
+    channels, valid = _crop_channels(image, ct, size, cfg.colour)
     centre = project_points(np.zeros((1, 3)), R_norm2cam, t0, intr.K)[0]
     rel = pts - centre
     sig_s, sig_d = cfg.sigma_scale, cfg.sigma_shift_frac * size
@@ -145,6 +148,7 @@ def refine_translation(image, mesh, R_norm2cam: np.ndarray, t_norm2cam: np.ndarr
     def totals(cands: np.ndarray, blur_px: float, sample=_bilinear) -> tuple[np.ndarray, np.ndarray]:
         """cands [C, 3] of (s, dx, dy) -> (edge score - prior, edge score in 0..1), the photo blurred ``blur_px``."""
         grads = np.stack([g for c in channels for g in _gradients(_blurred(c, blur_px))], axis=-1)  # [H, W, 2K]
+        grads *= valid[..., None]  # no edges where the crop leaves the photo
         cap = float(np.percentile(np.sqrt((grads**2).sum(axis=-1)), cfg.edge_quantile)) + 1e-6
         r, n = rel, normals
         u = centre[0] + cands[:, :1] * r[None, :, 0] + cands[:, 1:2]
