@@ -336,8 +336,7 @@ class Predictor:
         """The box's translation of ``est`` refined in place on its photo (pfs_cli.predict.translation)."""
         mesh = self.mesh_for(emb) if self.refine_translation and est.t_norm2cam is not None and intr else None
         if mesh is not None:
-            refine_estimate_translation(est, image, mesh.simplified(), emb.mesh_frame, intr, self.renderer,
-                                        self.translation_config)
+            refine_estimate_translation(est, image, mesh.simplified(), intr, self.renderer, self.translation_config)
 
     def predict_crops(self, crops, embeddings, top_k: int = 3) -> list[PoseEstimate]:
         """Predict crops that are already the network's input (float tensor [B, 3, S, S] in [0, 1], S the

@@ -184,16 +184,16 @@ def refine_translation(image, mesh, R_norm2cam: np.ndarray, t_norm2cam: np.ndarr
     return TranslationResult(t_new, True, s, (dx, dy), float(edge[b]), start)
 
 
-def refine_estimate_translation(est, image, mesh, mesh_frame, intrinsics: Intrinsics, renderer,
+def refine_estimate_translation(est, image, mesh, intrinsics: Intrinsics, renderer,
                                 cfg: TranslationConfig = TranslationConfig()) -> None:
     """Refine a :class:`pfs_cli.predict.predictor.PoseEstimate`'s box translation in place: its ``translation``
     gets what the search found (and the box's ``t_obj2cam_box``); when kept, ``t_norm2cam``, ``t_orig2cam`` and
-    ``t_note`` change. ``mesh_frame``: the embedding's ``(R_orig2canon, center_canon, scale)``."""
+    ``t_note`` change. ``mesh``: the norm mesh (or its render copy: the same frames)."""
     t0 = time.perf_counter()
     r = refine_translation(image, mesh, est.R_norm2cam, est.t_norm2cam, intrinsics, renderer, est.bbox, cfg)
     est.translation = {"source": "edges" if r.kept else "box", **r.as_dict(),
                        "t_obj2cam_box": [float(v) for v in est.t_orig2cam], "seconds": round(time.perf_counter() - t0, 3)}
     if r.kept:
-        _, center, scale = mesh_frame
-        est.t_norm2cam, est.t_orig2cam = r.t_norm2cam, r.t_norm2cam / scale - est.R_norm2cam @ center
+        est.t_norm2cam = r.t_norm2cam
+        _, est.t_orig2cam = mesh.pose_to_orig(est.R_norm2cam, r.t_norm2cam / mesh.scale)  # file units
         est.t_note = REFINED_NOTE
