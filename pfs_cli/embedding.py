@@ -315,7 +315,7 @@ def _check_meta(meta: dict) -> None:
         raise _Invalid(f"its n_points {str(n)[:20]!r} is not a positive whole number")
 
     if "tta" in meta:
-        from .model.decode import TTA_TRANSFORMS
+        from .tta import TTA_TRANSFORMS
 
         tta = meta["tta"]
         if encoder != "mv":

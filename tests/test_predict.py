@@ -267,12 +267,12 @@ def test_tta_views_are_the_shifted_and_mirrored_shapes(weights, horse_path):
     import torch
 
     from pfs_cli.mesh import load_mesh
-    from pfs_cli.model import decode
+    from pfs_cli import tta
     from pfs_cli.pose import Viewpoint
     from pfs_cli.predict import Predictor
 
     mesh = load_mesh(horse_path)
-    for transforms in (decode.TTA_TRANSFORMS, decode.tta_transforms(2),
+    for transforms in (tta.TTA_TRANSFORMS, tta.tta_transforms(2),
                        ((0.0, False), (15.0, False), (0.0, True), (45.0, True))):
         p = Predictor(weights["a"], tta=transforms, refine=False)
         cfg = p.config
@@ -296,7 +296,7 @@ def test_tta_embedding_holds_a_row_per_transform_and_no_tta_uses_the_first(tmp_p
     emb = tmp_path / "horse.npz"
     res = run("embed-shape", horse_path, "--out", emb, "--weights", weights["a"], "--json")
     info = json.loads(res.stdout)
-    from pfs_cli.model.decode import TTA_TRANSFORMS
+    from pfs_cli.tta import TTA_TRANSFORMS
 
     n_tta = len(TTA_TRANSFORMS)
     assert n_tta > 1 and info["tta_transforms"] == n_tta and info["dim"] == 12 * 256
@@ -328,7 +328,7 @@ def test_fewer_tta_passes_use_their_rows_of_an_embedding(tmp_path, weights, hors
     """--tta-passes 2 embeds shifts 0/30 only; an 8-pass embedding serves it with those two rows, to the
     same result; a pass count that is not offered is one line."""
     from pfs_cli.embedding import load_embedding
-    from pfs_cli.model.decode import TTA_TRANSFORMS, tta_transforms
+    from pfs_cli.tta import TTA_TRANSFORMS, tta_transforms
 
     assert tta_transforms(2) == ((0.0, False), (30.0, False)) and tta_transforms(1) == ((0.0, False),)
     assert set(tta_transforms(4)) <= set(TTA_TRANSFORMS) and len(set(tta_transforms(4))) == 4

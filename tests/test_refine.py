@@ -228,6 +228,19 @@ def test_an_alternative_start_and_the_prior_choose_the_result(shipped, horse_pat
     assert geodesic_error_deg(viewpoint_to_rotation(r.viewpoint), R_true) > 30.0
 
 
+def test_default_test_time_passes_follow_the_refinement():
+    """--tta without --tta-passes: 4 passes when the refinement runs (as accurate as 8 there), 8 without it (the
+    network alone loses with 4); a count asked for is kept either way."""
+    from pfs_cli.predict import Predictor
+    from pfs_cli.tta import tta_transforms
+
+    on, off = Predictor(None, refine=True), Predictor(None, refine=False)
+    assert on.refine and on.transforms == tta_transforms(4) == ((0.0, False), (30.0, False), (0.0, True), (30.0, True))
+    assert not off.refine and off.transforms == tta_transforms(8) and len(set(off.transforms)) == 8
+    assert Predictor(None, tta=8).tta_passes == 8 and Predictor(None, tta=2, refine=False).tta_passes == 2
+    assert Predictor(None, tta=False).tta_passes == 1
+
+
 def test_predict_reports_the_refinement_and_no_refine_turns_it_off(tmp_path, horse_path, monkeypatch, one_torch_thread):
     monkeypatch.chdir(tmp_path)
     _, gt = _photo(0)

@@ -44,7 +44,7 @@ def eval_bop_cmd(
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Folder for report.json, report.md and the plots.")] = None,
     bf16: Bf16Opt = False,
     tta: TtaOpt = True,
-    tta_passes: TtaPassesOpt = 8,
+    tta_passes: TtaPassesOpt = None,
     refine: RefineOpt = True,
     refine_translation: RefineTranslationOpt = False,
     symmetry: Annotated[str, typer.Option("--symmetry", help="Symmetric objects: auto (the dataset's models_info.json "
@@ -109,13 +109,13 @@ def eval_synthetic_cmd(
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Folder for report.json and report.md.")] = None,
     limit: Annotated[Optional[int], typer.Option(help="Only the first N samples.")] = None,
     tta: TtaOpt = True,
-    tta_passes: TtaPassesOpt = 8,
+    tta_passes: TtaPassesOpt = None,
     refine: RefineOpt = True,
     bf16: Bf16Opt = False,
     as_json: JsonOpt = False,
 ):
     """Acc_pi/6 and MedErr on a synthetic test set of held-out meshes, per category and mean."""
-    from ..model.decode import tta_transforms
+    from ..tta import tta_transforms
     from ..evaluate.synthetic import evaluate_synthetic
     from ..weights import DEFAULT_WEIGHTS_NAME
 
@@ -125,7 +125,8 @@ def eval_synthetic_cmd(
 
         check_output_dir(out, "--out")
     rep = evaluate_synthetic(weights or DEFAULT_WEIGHTS_NAME, testset, out_dir=out, bf16=bf16, limit=limit,
-                             random_shape=random_shape, tta=list(tta_transforms(tta_passes)) if tta else False,
+                             random_shape=random_shape,
+                             tta=(list(tta_transforms(tta_passes)) if tta_passes else True) if tta else False,
                              refine=refine)
     if as_json:
         print(json.dumps(rep))

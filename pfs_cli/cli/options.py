@@ -24,13 +24,14 @@ Bf16Opt = Annotated[bool, typer.Option("--bf16/--fp32", help="bfloat16 autocast 
 
 
 TtaOpt = Annotated[bool, typer.Option("--tta/--no-tta", help="Average passes over shape azimuth shifts and mirrors "
-                                      "(more accurate: benchmarks/accuracy.md; with 8 passes 4x the view renders per "
-                                      "mesh and about 2x slower in a folder run: benchmarks/speed.md).")]
+                                      "(more accurate: benchmarks/accuracy.md; with the default 4 passes twice the view "
+                                      "renders per mesh: benchmarks/speed.md).")]
 
 
-TtaPassesOpt = Annotated[int, typer.Option("--tta-passes", help="Test-time passes with --tta: 8 (shifts 0/15/30/45 x "
-                                           "mirror), 4 (shifts 0/30 x mirror), 2 (shifts 0/30: a quarter of the "
-                                           "shape-side work of 8) or 1 (= --no-tta).")]
+TtaPassesOpt = Annotated[Optional[int], typer.Option(
+    "--tta-passes", show_default=False, help="Test-time passes with --tta: 4 (shifts 0/30 x mirror) or 8 (shifts "
+    "0/15/30/45 x mirror); 2 (shifts 0/30) or 1 (= --no-tta). Default: 4 with the refinement (as accurate as 8 there, "
+    "half the shape-side work), 8 with --no-refine; embed-shape stores 8 (an embedding serves fewer).")]
 
 
 RefineOpt = Annotated[bool, typer.Option("--refine/--no-refine", help="Refine each viewpoint against renders of the "
@@ -84,11 +85,12 @@ def write_json_atomic(path: Path, obj) -> None:
     write_text_atomic(path, json.dumps(obj, indent=2) + "\n")
 
 
-def check_tta_passes(tta_passes: int) -> None:
+def check_tta_passes(tta_passes: int | None) -> None:
+    """A ``--tta-passes`` count: one of the offered ones, or None (the default: pfs_cli.tta.default_tta_passes)."""
     from ..errors import PfsError
-    from ..model.decode import TTA_PASS_COUNTS
+    from ..tta import TTA_PASS_COUNTS
 
-    if tta_passes not in TTA_PASS_COUNTS:
+    if tta_passes is not None and tta_passes not in TTA_PASS_COUNTS:
         raise PfsError(f"--tta-passes {tta_passes}: must be one of {', '.join(map(str, TTA_PASS_COUNTS))}")
 
 
@@ -98,11 +100,11 @@ RefineTranslationOpt = Annotated[bool, typer.Option(
     "helps when the rotation is right, not yet on average (benchmarks/trials.md); about 0.4 s a photo.")]
 
 
-def make_predictor(weights, bf16, batch_size=32, tta=True, tta_passes=8, refine=True, refine_translation=False):
+def make_predictor(weights, bf16, batch_size=32, tta=True, tta_passes=None, refine=True, refine_translation=False):
     from ..predict import Predictor
 
     check_tta_passes(tta_passes)
-    p = Predictor(weights, bf16=bf16, batch_size=batch_size, tta=tta_passes if tta else False, refine=refine,
+    p = Predictor(weights, bf16=bf16, batch_size=batch_size, tta=(tta_passes or True) if tta else False, refine=refine,
                   refine_translation=refine_translation)
     warn_if_untrained(p)
     return p

@@ -52,7 +52,7 @@ def predict_cmd(
     batch_size: Annotated[int, typer.Option(help="Images per forward pass.")] = 32,
     bf16: Bf16Opt = False,
     tta: TtaOpt = True,
-    tta_passes: TtaPassesOpt = 8,
+    tta_passes: TtaPassesOpt = None,
     refine: RefineOpt = True,
     refine_translation: RefineTranslationOpt = False,
     symmetry: SymmetryOpt = "auto",

@@ -11,6 +11,7 @@ from typing import Annotated, Optional
 import typer
 
 from .app import app, boundary
+from ..tta import NETWORK_TTA_PASSES
 from .options import (
     Bf16Opt,
     JsonOpt,
@@ -141,7 +142,7 @@ def embed_shape_cmd(
     up: UpOpt = "y",
     bf16: Bf16Opt = False,
     tta: TtaOpt = True,
-    tta_passes: TtaPassesOpt = 8,
+    tta_passes: TtaPassesOpt = NETWORK_TTA_PASSES,
     refine: Annotated[bool, typer.Option("--refine/--no-refine", help="Also render the refinement's template bank "
                                          "(the mesh over a viewpoint grid, kept as features) into the file, so "
                                          "predict refines without rendering it per run.")] = True,

@@ -122,8 +122,8 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
 
     ``random_shape``: give every sample the shape of ANOTHER test mesh (a fixed derangement of the
     meshes, seed 0): the gap to the true-shape result is what the shape input adds.
-    ``tta``: average over the shape shifts and mirrors of
-    :data:`pfs_cli.model.decode.TTA_TRANSFORMS` (8 forward passes per sample; encoder 'mv'
+    ``tta``: True averages over the shape shifts and mirrors of
+    :func:`pfs_cli.tta.tta_transforms` (``DEFAULT_TTA_PASSES`` forward passes per sample; encoder 'mv'
     only, ignored for the others, and the report's ``tta`` says which was done), or over an
     explicit list of ``(shift_deg, flip)`` transforms (``tta_transforms`` in the report).
     ``refine``: render-and-compare refinement of each viewpoint (:mod:`pfs_cli.predict.refine`) with the

@@ -231,27 +231,6 @@ def pose_loss(outputs: dict[str, Tensor], targets: dict[str, Tensor],
 
 # -- test-time augmentation --------------------------------------------------------------------
 
-# The shape transforms of test-time augmentation: (azimuth shift of the shape, deg; mirror).
-# Training draws shifts in +-45 deg (AugmentConfig.azimuth_shift_deg) and mirrors half the samples.
-TTA_TRANSFORMS = tuple((float(s), f) for f in (False, True) for s in (0, 15, 30, 45))
-
-# Cheaper subsets, by number of passes (benchmarks/trials.md, session 4: on the validation set 2 passes
-# come within 2 points of 8 at a quarter of the shape-side cost). Row 0 is always the plain shape.
-TTA_PASS_COUNTS = (1, 2, 4, 8)
-
-
-def tta_transforms(passes: int = 8) -> tuple:
-    """The (shift_deg, flip) transforms of ``passes`` test-time passes: 1 = none, 2 = shifts 0/30,
-    4 = shifts 0/30 with and without the mirror, 8 = :data:`TTA_TRANSFORMS`."""
-    if passes not in TTA_PASS_COUNTS:
-        raise ValueError(f"test-time passes must be one of {', '.join(map(str, TTA_PASS_COUNTS))}, got {passes}")
-    if passes == 8:
-        return TTA_TRANSFORMS
-    shifts = (0.0,) if passes == 1 else (0.0, 30.0)
-    mirrors = (False, True) if passes == 4 else (False,)
-    return tuple((sh, f) for f in mirrors for sh in shifts)
-
-
 def untransform_outputs(outputs: dict[str, Tensor], shift_deg: float, flip: bool, config=None) -> dict[str, Tensor]:
     """Head outputs for a transformed input -> outputs for the original one.
 

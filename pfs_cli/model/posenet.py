@@ -370,7 +370,7 @@ class PoseNet(nn.Module):
     def forward_tta(self, images: Tensor, shape_features: list, transforms) -> dict[str, Tensor]:
         """Head outputs averaged over test-time transforms, in the original frame.
 
-        ``transforms``: ``(shift_deg, flip)`` pairs (:data:`pfs_cli.model.decode.TTA_TRANSFORMS`);
+        ``transforms``: ``(shift_deg, flip)`` pairs (:data:`pfs_cli.tta.TTA_TRANSFORMS`);
         ``shape_features[k]``: the shape feature of the shape under transform k (None for encoder
         'none'). The image side runs once per mirror state; one transform is a plain forward.
         """

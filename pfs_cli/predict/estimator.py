@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import PfsError
+from ..tta import TTA_PASS_COUNTS
 
 BoxSource = str  # "given" | "alpha" | "detected" | "full-image" | "file:<name>"
 
@@ -98,7 +99,7 @@ class PoseEstimator:
     """Weights loaded once; :meth:`shape` opens a mesh or embedding; :meth:`estimate` gives records.
 
     Options as the CLI's: ``tta`` / ``tta_passes`` (test-time passes over shifted and mirrored copies
-    of the shape), ``refine`` (render-and-compare), ``refine_translation``
+    of the shape; None: 4 with the refinement, else 8), ``refine`` (render-and-compare), ``refine_translation``
     (the box's translation refined on the photo's edges, pfs_cli.predict.translation; off by default), ``bf16``
     (autocast, fast only with AMX),
     ``symmetry`` (``"auto"``: detect the mesh's symmetry, or use the one an embedding holds; ``"none"``;
@@ -106,13 +107,12 @@ class PoseEstimator:
     a symmetric shape's records report one canonical member of the class (docs/OUTPUT.md).
     """
 
-    def __init__(self, weights: str | None = None, *, tta: bool = True, tta_passes: int = 8, refine: bool = True,
+    def __init__(self, weights: str | None = None, *, tta: bool = True, tta_passes: int | None = None, refine: bool = True,
                  bf16: bool = False, batch_size: int = 32, device: str = "cpu", symmetry="auto", detect: str = "auto",
                  refine_translation: bool = False):
-        from ..model.decode import TTA_PASS_COUNTS
         from .predictor import Predictor
 
-        if tta_passes not in TTA_PASS_COUNTS:
+        if tta_passes is not None and tta_passes not in TTA_PASS_COUNTS:
             raise PfsError(f"--tta-passes {tta_passes}: must be one of {', '.join(map(str, TTA_PASS_COUNTS))}")
         if batch_size < 1:
             raise PfsError(f"--batch-size {batch_size}: must be at least 1")
@@ -121,7 +121,7 @@ class PoseEstimator:
 
         self.symmetry = symmetry if isinstance(symmetry, Symmetries) else parse_mode(symmetry)
         self.predictor = Predictor(weights, device=device, bf16=bf16, batch_size=batch_size,
-                                   tta=tta_passes if tta else False, refine=refine,
+                                   tta=(tta_passes or True) if tta else False, refine=refine,
                                    refine_translation=refine_translation)
         from .localise import DETECT_MODES
 

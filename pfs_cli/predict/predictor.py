@@ -87,25 +87,26 @@ class Predictor:
         self.trained = self.weights_id["kind"] not in ("random init", "smoke")
         self.bf16 = bool(bf16)
         self.batch_size = int(batch_size)
+        # Render-and-compare refinement of each viewpoint (pfs_cli.predict.refine): on by default for the models
+        # that have the spatial match encoder it scores with; it needs the mesh (kept in memory, or
+        # reloaded from an embedding's recorded path).
+        self.refine = bool(refine) and can_refine(self.config)
         # Test-time augmentation (encoder 'mv'): the shape embedded under the azimuth shifts and mirrors of
-        # pfs_cli.model.decode.tta_transforms; predict averages the passes (benchmarks/accuracy.md).
-        # ``tta``: True = 8 passes, False = 1, a pass count (1, 2, 4, 8), or a list of (shift_deg, flip).
-        from ..model.decode import tta_transforms
+        # pfs_cli.tta.tta_transforms; predict averages the passes (benchmarks/accuracy.md).
+        # ``tta``: True = the default count (4 with the refinement, else 8: pfs_cli.tta.default_tta_passes), False =
+        # 1, a pass count (1, 2, 4, 8), or a list of (shift_deg, flip).
+        from ..tta import default_tta_passes, tta_transforms
 
         if isinstance(tta, (list, tuple)):  # explicit transforms (benchmarks/tta_variants.py)
             transforms = tuple((float(sh), bool(fl)) for sh, fl in tta) or ((0.0, False),)
             if transforms[0] != (0.0, False):
                 raise ValueError(f"the first test-time transform must be the plain shape (0, False), got {tta[0]}")
         else:  # a bad count fails here
-            transforms = tta_transforms(8 if tta is True else 1 if tta is False else int(tta))
+            transforms = tta_transforms(default_tta_passes(self.refine) if tta is True else 1 if tta is False else int(tta))
         self.tta_passes = len(transforms) if self.config.encoder == "mv" else 1
         self.transforms = transforms[: self.tta_passes]  # the (shift_deg, flip) of these passes, row 0 the plain shape
         self.tta = self.tta_passes > 1
         self._renderer = None
-        # Render-and-compare refinement of each viewpoint (pfs_cli.predict.refine): on by default for the models
-        # that have the spatial match encoder it scores with; it needs the mesh (kept in memory, or
-        # reloaded from an embedding's recorded path).
-        self.refine = bool(refine) and can_refine(self.config)
         # the refinement's settings: RefineConfig's defaults, with the fields a weights manifest's optional
         # "refine" object sets (docs/WEIGHTS.md); checked here, at load time, with one line naming the manifest
         self.refine_config = RefineConfig.from_dict(lw.manifest.get("refine"),
@@ -265,7 +266,7 @@ class Predictor:
         held = [(float(s), bool(f)) for s, f in emb.meta.get("tta", [[0.0, False]])]
         used = sum(t in set(self.transforms) for t in held) or 1
         if emb.feature is not None and self.tta_passes > used and ("tta", self.tta_passes) not in emb.warned:
-            from ..model.decode import TTA_PASS_COUNTS, tta_transforms
+            from ..tta import NETWORK_TTA_PASSES, TTA_PASS_COUNTS, tta_transforms
 
             emb.warned.add(("tta", self.tta_passes))
             instead = (f"--tta-passes {used}" if used > 1 and used in TTA_PASS_COUNTS
@@ -273,7 +274,7 @@ class Predictor:
             made = "made with --no-tta" if len(held) == 1 else f"made with {len(held)} test-time passes"
             print(f"warning: {source}: {made}: it holds {used} of the {self.tta_passes} test-time passes asked for, "
                   f"so predict runs only {used}; re-run `pfs embed-shape` with --tta"
-                  f"{'' if self.tta_passes == 8 else f' --tta-passes {self.tta_passes}'}, or pass {instead}",
+                  f"{'' if self.tta_passes == NETWORK_TTA_PASSES else f' --tta-passes {self.tta_passes}'}, or pass {instead}",
                   file=sys.stderr)
 
     def mesh_for(self, emb: ShapeEmbedding):
