@@ -67,6 +67,18 @@ def test_thepooled_bank_is_the_pooled_features_renormalised(estimator):
     assert torch.allclose(pooled, want, atol=1e-5)
 
 
+def test_places_are_ranked_by_score_plus_the_size_prior(estimator):
+    """A place's rank is its score plus the prior per doubling of its side above the smallest region searched;
+    the default prior is on (small windows are many: the best of them by chance outscores the object)."""
+    ref = estimator.predictor.refiner
+    lo = ref.crop_context * LocaliseConfig().min_object_px
+    loc = Localiser(ref, LocaliseConfig(size_prior_per_octave=0.05))
+    assert loc.rank(0.5, lo) == pytest.approx(0.5) and loc.rank(0.5, 4 * lo) == pytest.approx(0.6)
+    assert loc.rank(0.58, lo) < loc.rank(0.5, 4 * lo)  # a small place needs a clearly better score to win
+    assert Localiser(ref, LocaliseConfig(size_prior_per_octave=0.0)).rank(0.5, 4 * lo) == pytest.approx(0.5)
+    assert LocaliseConfig().size_prior_per_octave > 0
+
+
 def test_a_small_object_is_found_and_its_box_recovered(estimator, horse_shape, renderer):
     """The horse about 110 px wide in a 640x480 photo, off-centre, seen from the side: the found box overlaps the
     truth (harder views miss more often: benchmarks/accuracy.md, "Finding the object")."""

@@ -18,8 +18,13 @@ viewpoint.
    side); the object box inside it is the silhouette box of the winning template, rendered once and framed
    the same way, so the reported box has the object's aspect, not the square's.
 
+**Ranking** (:meth:`Localiser.rank`): places are compared by their score plus a size prior,
+``size_prior_per_octave`` per doubling of the region's side above the smallest searched. Small windows are
+many (a quarter as many per doubling), so the best of them by chance (a texture, a corner of another object)
+often outscores the object itself; the prior was tuned on the validation find set (benchmarks/trials.md, session 22).
+
 **Found or not** (:class:`LocaliseConfig` thresholds, tuned on a validation set, benchmarks/accuracy.md): the
-winner's score must reach ``min_score``, and beat the best verified place elsewhere (IoU under
+winner's score must reach ``min_score``, and its rank beat the best verified place elsewhere (IoU under
 ``distinct_iou`` with it) by ``min_margin``; else the result says why (``reason``) and lists the candidates.
 
 Boxes are ``(x, y, w, h)`` in photo pixels; a region is the square the network crops.
@@ -55,6 +60,8 @@ class LocaliseConfig:
     min_score: float = 0.45  # found: the winner scores at least this (cosine) ...
     min_margin: float = 0.05  # ... and this much above the best other place
     candidates_reported: int = 3  # places listed in the result
+    size_prior_per_octave: float = 0.05  # places are ranked by score + this x log2(region side / the smallest
+    # region side): small windows are many, so the best of them by chance scores high (a texture, part of another object)
     min_template_aspect: float = 0.15  # templates whose silhouette box is thinner (short / long side) are left out:
     # an edge-on view of a flat part is a line, and lines are everywhere in a photo
 
@@ -155,6 +162,11 @@ class Localiser:
         return np.concatenate(best), np.concatenate(idx)
 
     # -- the search ------------------------------------------------------------------------
+    def rank(self, score: float, side: float) -> float:
+        """A place's rank: its score plus the size prior (:attr:`LocaliseConfig.size_prior_per_octave`)."""
+        lo = self.refiner.crop_context * self.cfg.min_object_px
+        return float(score) + self.cfg.size_prior_per_octave * float(np.log2(max(side, 1e-6) / lo))
+
     def scales(self, width: int, height: int) -> list[float]:
         """Region sides (px) of the proposal stage: from the smallest object's region to the shorter side."""
         lo = self.refiner.crop_context * self.cfg.min_object_px
@@ -184,7 +196,7 @@ class Localiser:
             for (i, j), s in np.ndenumerate(best):
                 if (j * stride_px + self.input_px) / f <= image.width + 1 and (i * stride_px + self.input_px) / f <= image.height + 1:
                     out.append((float(s), (j * stride_px / f, i * stride_px / f, side, side)))
-        out.sort(key=lambda t: -t[0])
+        out.sort(key=lambda t: -self.rank(t[0], t[1][2]))
         return out
 
     def silhouettes(self, bank, mesh) -> np.ndarray | None:
@@ -255,16 +267,17 @@ class Localiser:
         scores, tmpl = self._crop_scores(image, regions, bank_t)
         n_crops = len(regions)
         places = [(float(scores[k]), regions[k], int(tmpl[k])) for k in range(len(regions))]
-        places.sort(key=lambda t: -t[0])
+        places.sort(key=lambda t: -self.rank(t[0], t[1][2]))
         moved = []
         for s, r, t in places[: cfg.refine_top]:
             (s, r, t), n = self._local_search(image, bank_t, s, r, t)
             n_crops += n
             moved.append((s, r, t))
-        places = sorted(moved + places[cfg.refine_top :], key=lambda t: -t[0])
+        places = sorted(moved + places[cfg.refine_top :], key=lambda t: -self.rank(t[0], t[1][2]))
         best_s, best_r, best_t = places[0]
         distinct = [p for p in places[1:] if box_iou(p[1], best_r) < cfg.distinct_iou]
         runner = distinct[0][0] if distinct else None
+        rank_gap = None if not distinct else self.rank(best_s, best_r[2]) - self.rank(distinct[0][0], distinct[0][1][2])
         box, vp = self._object_box(bank, mesh, best_t, best_r, image.width, image.height)
         reported = [(best_s, best_r, best_t)]
         for p in distinct:
@@ -275,8 +288,9 @@ class Localiser:
         reason = None
         if best_s < cfg.min_score:
             reason = f"no place looks like the mesh: best score {best_s:.3f} < {cfg.min_score}"
-        elif runner is not None and best_s - runner < cfg.min_margin:
-            close = sum(1 for p in distinct if best_s - p[0] < cfg.min_margin) + 1
+        elif rank_gap is not None and rank_gap < cfg.min_margin:
+            best_rank = self.rank(best_s, best_r[2])
+            close = sum(1 for p in distinct if best_rank - self.rank(p[0], p[1][2]) < cfg.min_margin) + 1
             reason = (f"ambiguous: {close} places score within {cfg.min_margin} of the best "
                       f"({best_s:.3f} vs {runner:.3f})")
         return Localisation(box, best_r, best_s, reason is None, reason, runner, cands, vp, len(windows), n_crops,
@@ -297,8 +311,9 @@ class Localiser:
                     if ms >= self.refiner.crop_context * cfg.min_object_px * 0.8]
             sc, tm = self._crop_scores(image, cand, bank_t)
             n += len(cand)
-            j = int(np.argmax(sc))
-            if sc[j] > score:
+            ranks = [self.rank(v, c[2]) for v, c in zip(sc, cand)]
+            j = int(np.argmax(ranks))
+            if ranks[j] > self.rank(score, region[2]):
                 score, region, tmpl = float(sc[j]), cand[j], int(tm[j])
             step /= 2
         if cfg.grow_tolerance > 0:
