@@ -65,12 +65,18 @@ def template_classes(azimuths_deg, elevations_deg, quotient, tol_deg: float) -> 
     return classes
 
 
-def build_bank(refiner, mesh, azimuth_step_deg: float, elevations_deg, batch: int = 48, quotient=None,
+def build_bank(refiner, mesh, azimuth_step_deg: float, elevations_deg, batch: int = 16, quotient=None,
                symmetry: dict | None = None) -> TemplateBank:
     """Render and encode the templates of ``mesh`` (a loaded Mesh) with a :class:`Refiner`'s renderer and
     scorer, at its default camera distance. With the shape's symmetry ``quotient``
     (:class:`pfs_cli.predict.symmetric.Quotient`, from ``symmetry``: the embedding's meta, BOP lists), only
-    one template per class is rendered (:func:`template_classes`)."""
+    one template per class is rendered (:func:`template_classes`).
+
+    The scorer encodes each ``batch`` of renders in a worker thread while this thread renders the next (the GL
+    context stays in the thread that made it; torch releases the GIL): the horse's bank 2.4 s -> 1.3-1.6 s on
+    2 AVX2 cores, and batches of 16 encode faster than of 48 or 192 there (benchmarks/speed.md, session 22)."""
+    from concurrent.futures import ThreadPoolExecutor
+
     azimuths, elevations = bank_grid(azimuth_step_deg, elevations_deg)
     vps = [Viewpoint(float(a), float(e), 0.0) for e in elevations for a in azimuths]
     classes, tol = None, None
@@ -81,11 +87,12 @@ def build_bank(refiner, mesh, azimuth_step_deg: float, elevations_deg, batch: in
             classes = None
     todo = list(range(len(vps))) if classes is None else [int(i) for i in np.unique(classes)]
     distance = float(refiner.cfg.distance_radii)
-    rows = []
-    for s in range(0, len(todo), batch):
-        crops = refiner.render_crops(mesh, [viewpoint_to_rotation(vps[i]) for i in todo[s : s + batch]], distance)
-        rows.append(refiner.features(crops).numpy())
-    features = np.concatenate(rows).astype(np.float16)
+    with ThreadPoolExecutor(max_workers=1) as encoder:
+        jobs = [encoder.submit(refiner.features,
+                               refiner.render_crops(mesh, [viewpoint_to_rotation(vps[i]) for i in todo[s : s + batch]],
+                                                    distance))
+                for s in range(0, len(todo), batch)]
+        features = np.concatenate([j.result().numpy() for j in jobs]).astype(np.float16)
     if classes is not None:  # each template gets its representative's row
         features = features[np.searchsorted(np.asarray(todo), classes)]
     meta = {"format": BANK_FORMAT, "scorer": refiner.scorer_name, "comparator_sha256": refiner.comparator_sha256,
