@@ -37,7 +37,7 @@ TtaPassesOpt = Annotated[Optional[int], typer.Option(
 RefineOpt = Annotated[bool, typer.Option("--refine/--no-refine", help="Refine each viewpoint against renders of the "
                                          "mesh made once per shape (the template bank, stored by embed-shape): every "
                                          "viewpoint is searched (more accurate: benchmarks/accuracy.md; about 0.2 s and "
-                                         "2 renders per image on 2 cores, the bank about 4 s once: benchmarks/speed.md).")]
+                                         "2 renders per image on 2 cores, the bank about 2 s once: benchmarks/speed.md).")]
 
 
 SymmetryOpt = Annotated[str, typer.Option("--symmetry", help="The shape's rotational symmetry: auto (detected "
