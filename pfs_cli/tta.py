@@ -1,4 +1,4 @@
-"""The shape transforms of test-time augmentation (no imports: the CLI reads its default at start-up).
+"""The shape transforms of test-time augmentation (no imports at load: the CLI reads its default at start-up).
 
 A pass embeds the shape's views under one transform, ``(azimuth shift of the shape, deg; mirror)``
 (:func:`pfs_cli.views.select_views`); predict undoes each pass's transform on its outputs
@@ -36,3 +36,13 @@ def tta_transforms(passes: int) -> tuple:
     shifts = (0.0,) if passes == 1 else (0.0, 30.0)
     mirrors = (False, True) if passes == 4 else (False,)
     return tuple((sh, f) for f in mirrors for sh in shifts)
+
+
+def predictor_tta(tta: bool, passes: int | None):
+    """The :class:`pfs_cli.predict.Predictor` ``tta`` argument of the options ``--tta/--no-tta`` and ``--tta-passes``
+    (None: :func:`default_tta_passes`); a count that is not offered is one :class:`pfs_cli.errors.PfsError` line."""
+    if passes is not None and passes not in TTA_PASS_COUNTS:
+        from .errors import PfsError
+
+        raise PfsError(f"--tta-passes {passes}: must be one of {', '.join(map(str, TTA_PASS_COUNTS))}")
+    return (passes or True) if tta else False

@@ -18,7 +18,6 @@ from .options import (
     TtaOpt,
     TtaPassesOpt,
     WeightsOpt,
-    check_tta_passes,
     make_predictor,
     num,
     pct,
@@ -115,19 +114,17 @@ def eval_synthetic_cmd(
     as_json: JsonOpt = False,
 ):
     """Acc_pi/6 and MedErr on a synthetic test set of held-out meshes, per category and mean."""
-    from ..tta import tta_transforms
     from ..evaluate.synthetic import evaluate_synthetic
+    from ..tta import predictor_tta
     from ..weights import DEFAULT_WEIGHTS_NAME
 
-    check_tta_passes(tta_passes)
+    tta_arg = predictor_tta(tta, tta_passes)  # a bad count: one line, before the work
     if out is not None:
         from ..io import check_output_dir
 
         check_output_dir(out, "--out")
     rep = evaluate_synthetic(weights or DEFAULT_WEIGHTS_NAME, testset, out_dir=out, bf16=bf16, limit=limit,
-                             random_shape=random_shape,
-                             tta=(list(tta_transforms(tta_passes)) if tta_passes else True) if tta else False,
-                             refine=refine)
+                             random_shape=random_shape, tta=tta_arg, refine=refine)
     if as_json:
         print(json.dumps(rep))
     else:

@@ -85,15 +85,6 @@ def write_json_atomic(path: Path, obj) -> None:
     write_text_atomic(path, json.dumps(obj, indent=2) + "\n")
 
 
-def check_tta_passes(tta_passes: int | None) -> None:
-    """A ``--tta-passes`` count: one of the offered ones, or None (the default: pfs_cli.tta.default_tta_passes)."""
-    from ..errors import PfsError
-    from ..tta import TTA_PASS_COUNTS
-
-    if tta_passes is not None and tta_passes not in TTA_PASS_COUNTS:
-        raise PfsError(f"--tta-passes {tta_passes}: must be one of {', '.join(map(str, TTA_PASS_COUNTS))}")
-
-
 RefineTranslationOpt = Annotated[bool, typer.Option(
     "--refine-translation/--no-refine-translation", help="With intrinsics: after the rotation, slide and scale the "
     "mesh's outline over the photo's edges to refine the box's translation (record: translation). Off by default: it "
@@ -102,9 +93,9 @@ RefineTranslationOpt = Annotated[bool, typer.Option(
 
 def make_predictor(weights, bf16, batch_size=32, tta=True, tta_passes=None, refine=True, refine_translation=False):
     from ..predict import Predictor
+    from ..tta import predictor_tta
 
-    check_tta_passes(tta_passes)
-    p = Predictor(weights, bf16=bf16, batch_size=batch_size, tta=(tta_passes or True) if tta else False, refine=refine,
+    p = Predictor(weights, bf16=bf16, batch_size=batch_size, tta=predictor_tta(tta, tta_passes), refine=refine,
                   refine_translation=refine_translation)
     warn_if_untrained(p)
     return p

@@ -10,8 +10,8 @@ from typing import Annotated, Optional
 
 import typer
 
-from .app import app, boundary
 from ..tta import NETWORK_TTA_PASSES
+from .app import app, boundary
 from .options import (
     Bf16Opt,
     JsonOpt,

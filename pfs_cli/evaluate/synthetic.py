@@ -112,7 +112,7 @@ def _load_testset(testset_dir: Path):
 
 def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
                        batch_size: int = 32, device: str = "cpu", bf16: bool = False, limit: int | None = None,
-                       random_shape: bool = False, tta: bool | list | tuple = False, refine: bool = False) -> dict:
+                       random_shape: bool = False, tta: bool | int | list | tuple = False, refine: bool = False) -> dict:
     """Run ``weights`` (a name, a path, or a PoseNet) on the test set; write report.json / report.md.
 
     The samples are the set's query crops, already at the crop size (resized to the weights' input size
@@ -122,10 +122,10 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
 
     ``random_shape``: give every sample the shape of ANOTHER test mesh (a fixed derangement of the
     meshes, seed 0): the gap to the true-shape result is what the shape input adds.
-    ``tta``: True averages over the shape shifts and mirrors of
-    :func:`pfs_cli.tta.tta_transforms` (``DEFAULT_TTA_PASSES`` forward passes per sample; encoder 'mv'
-    only, ignored for the others, and the report's ``tta`` says which was done), or over an
-    explicit list of ``(shift_deg, flip)`` transforms (``tta_transforms`` in the report).
+    ``tta``: True averages over the default passes' shape shifts and mirrors
+    (:func:`pfs_cli.tta.default_tta_passes`: 4 with the refinement, else 8; encoder 'mv' only, ignored for the
+    others, and the report's ``tta`` says which was done), a pass count (:func:`pfs_cli.tta.tta_transforms`), or
+    an explicit list of ``(shift_deg, flip)`` transforms (``tta_transforms`` in the report).
     ``refine``: render-and-compare refinement of each viewpoint (:mod:`pfs_cli.predict.refine`) with the
     sample's mesh (the other mesh with ``random_shape``), for models that have the match encoder;
     the report's ``refine`` says whether it ran. Without a box or intrinsics, its camera distance is
@@ -148,7 +148,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     ts = _load_testset(tdir)
     info = json.loads((tdir / "testset.json").read_text())
     predictor = Predictor(weights, device=device, bf16=bf16, batch_size=batch_size, refine=refine,
-                          tta=tta if isinstance(tta, (list, tuple)) else bool(tta), channels_last=False)
+                          tta=tta, channels_last=False)
     wid = {k: predictor.weights_id[k] for k in ("name", "sha256")}
     mc = predictor.config
     cc = load_cache_config(tdir / "cache")

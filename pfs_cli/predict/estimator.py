@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..errors import PfsError
-from ..tta import TTA_PASS_COUNTS
+from ..tta import predictor_tta
 
 BoxSource = str  # "given" | "alpha" | "detected" | "full-image" | "file:<name>"
 
@@ -112,8 +112,6 @@ class PoseEstimator:
                  refine_translation: bool = False):
         from .predictor import Predictor
 
-        if tta_passes is not None and tta_passes not in TTA_PASS_COUNTS:
-            raise PfsError(f"--tta-passes {tta_passes}: must be one of {', '.join(map(str, TTA_PASS_COUNTS))}")
         if batch_size < 1:
             raise PfsError(f"--batch-size {batch_size}: must be at least 1")
         from ..symmetry import Symmetries
@@ -121,7 +119,7 @@ class PoseEstimator:
 
         self.symmetry = symmetry if isinstance(symmetry, Symmetries) else parse_mode(symmetry)
         self.predictor = Predictor(weights, device=device, bf16=bf16, batch_size=batch_size,
-                                   tta=(tta_passes or True) if tta else False, refine=refine,
+                                   tta=predictor_tta(tta, tta_passes), refine=refine,
                                    refine_translation=refine_translation)
         from .localise import DETECT_MODES
 
