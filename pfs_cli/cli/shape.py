@@ -155,7 +155,6 @@ def embed_shape_cmd(
 
     from ..embedding import save_embedding
     from ..mesh import load_mesh
-    from ..predict.symmetric import apply_to_embedding
 
     if out.suffix != ".npz":
         from ..embedding import EmbeddingError
@@ -168,9 +167,8 @@ def embed_shape_cmd(
     predictor = make_predictor(weights, bf16, tta=tta, tta_passes=tta_passes, refine=refine)
     t0 = time.perf_counter()
     mesh = load_mesh(mesh_path, up=up)
-    emb = predictor.embed_mesh(mesh)
-    apply_to_embedding(emb, sym_mode, mesh)  # the shape's symmetry, in the file's meta (issue 30)
-    predictor.templates_for(emb, mesh)  # the template bank (with --refine): one render per symmetry class
+    # the shape's symmetry in the file's meta (issue 30) and the template bank (with --refine): one render per class
+    emb = predictor.embed_mesh(mesh, sym_mode, templates=True)
     save_embedding(emb, out)
     dt = time.perf_counter() - t0
     info = {"embedding": str(out), "mesh": str(mesh_path), "mesh_sha256": mesh.sha256, "weights": predictor.weights_id,

@@ -148,19 +148,19 @@ class PoseEstimator:
         return Shape(str(path), mesh.sha256, up, mesh=mesh)
 
     def embed(self, shape: Shape) -> Shape:
-        """Make the shape's embedding (renders its views once) if it has none yet; set its symmetry by
-        this estimator's ``symmetry`` mode (:func:`pfs_cli.predict.symmetric.apply_to_embedding`)."""
+        """Make the shape's embedding (renders its views and its template bank once, with the symmetry of this
+        estimator's ``symmetry`` mode) if it has none yet; set a loaded embedding's symmetry by the mode
+        (:func:`pfs_cli.predict.symmetric.apply_to_embedding`)."""
         from .symmetric import apply_to_embedding
 
-        t0 = time.perf_counter() if shape.embedding is None else None
-        if t0 is not None:
-            shape.embedding = self.predictor.embed_mesh(shape.mesh)
+        if shape.embedding is None:
+            t0 = time.perf_counter()
+            shape.embedding = self.predictor.embed_mesh(shape.mesh, self.symmetry, templates=True)
+            shape.embed_ms = (time.perf_counter() - t0) * 1000
+            return shape
         emb = shape.embedding
         need_mesh = self.symmetry == "auto" and "symmetry" not in emb.meta
         apply_to_embedding(emb, self.symmetry, self.mesh_of(shape) if need_mesh else None)
-        if t0 is not None:  # the template bank, once the symmetry is known: one render per symmetry class
-            self.predictor.templates_for(emb, shape.mesh)
-            shape.embed_ms = (time.perf_counter() - t0) * 1000
         return shape
 
     def shape(self, mesh_or_embedding, up: str = "y") -> Shape:

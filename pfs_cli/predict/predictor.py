@@ -134,21 +134,45 @@ class Predictor:
         return self._refiner
 
     # -- shape ------------------------------------------------------------------------------
-    def embed_mesh(self, mesh) -> ShapeEmbedding:
-        """Render the views (or sample points) of a loaded Mesh and encode them once."""
+    def embed_mesh(self, mesh, symmetry="none", templates: bool = False) -> ShapeEmbedding:
+        """Render the views (or sample points) of a loaded Mesh and encode them once.
+
+        ``symmetry``: a :func:`pfs_cli.predict.symmetric.parse_mode` mode (``"none"``, ``"auto"``: detected from
+        the mesh, or a file's Symmetries), set in the embedding's meta. ``templates``: also make the refinement's
+        template bank (:meth:`templates_for`: one render per symmetry class), rendered in this thread while
+        the views are encoded in a worker thread (the GL context stays in this one; torch releases the GIL):
+        on 2 AVX2 cores the horse's cold embedding in predict 3.87 -> 3.51 s, ``embed-shape`` 6.40 -> 5.67 s
+        (benchmarks/speed.md, session 23). The features are the same to the bit."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        from .symmetric import resolve
+
+        x = self._shape_inputs(mesh)
+        with ThreadPoolExecutor(max_workers=1) as worker:
+            job = worker.submit(self._embed, x, mesh)
+            found = resolve(symmetry, mesh)  # numpy, while the views encode
+            bank = self._make_bank(mesh, found) if templates else None
+            emb = job.result()
+        if found is not None:
+            emb.meta["symmetry"] = found
+        emb.templates = bank
+        return emb
+
+    def _shape_inputs(self, mesh):
+        """What the shape encoder reads of a loaded Mesh: views [T, V, 3, S, S] (encoder 'mv'), points
+        [1, 3, N] ('pc'), or None ('none')."""
         import torch
 
         cfg = self.config
-        x = None
         if cfg.encoder == "mv" and self.tta:
-            x = self._tta_views(mesh, self.transforms)
-        elif cfg.encoder == "mv":
+            return self._tta_views(mesh, self.transforms)
+        if cfg.encoder == "mv":
             vps = [Viewpoint(a, e, 0.0) for a, e in zip(cfg.view_azimuths_deg, cfg.view_elevations_deg)]
             views = self.renderer.render_view_list(mesh.simplified(), vps, cfg.view_size_px, style="grey", tight=True)
-            x = torch.from_numpy(views).permute(0, 3, 1, 2).float().div_(255.0).contiguous().unsqueeze(0)
-        elif cfg.encoder == "pc":
-            x = torch.from_numpy(mesh.sample_points(cfg.n_points, seed=0).T.copy()).unsqueeze(0)
-        return self._embed(x, mesh)
+            return torch.from_numpy(views).permute(0, 3, 1, 2).float().div_(255.0).contiguous().unsqueeze(0)
+        if cfg.encoder == "pc":
+            return torch.from_numpy(mesh.sample_points(cfg.n_points, seed=0).T.copy()).unsqueeze(0)
+        return None
 
     def embed_inputs(self, mesh=None, *, view_grid=None, view_az_step_deg: float | None = None,
                      view_elevations_deg=None, points=None) -> ShapeEmbedding:
@@ -198,13 +222,22 @@ class Predictor:
         """The embedding's template bank when this predictor refines with one: the one it holds if it fits
         this refinement (:func:`pfs_cli.predict.templates.bank_fits`), else made now from ``mesh`` and kept on
         it. None when refinement is off or climbs instead (refine setting ``search: climb``)."""
-        if not self.refine or self.refine_config.search != "bank" or mesh is None:
+        if not self._banks(mesh):
             return None
         from .templates import bank_fits
 
         if emb.templates is None or not bank_fits(emb.templates, self.refiner, emb.meta.get("symmetry")):
-            emb.templates = self.refiner.build_bank(mesh, emb.meta.get("symmetry"))  # one render per class
+            emb.templates = self._make_bank(mesh, emb.meta.get("symmetry"))
         return emb.templates
+
+    def _banks(self, mesh) -> bool:
+        """Whether this predictor refines ``mesh`` by a template bank (refinement on, ``search: bank``, a mesh)."""
+        return self.refine and self.refine_config.search == "bank" and mesh is not None
+
+    def _make_bank(self, mesh, symmetry: dict | None):
+        """A new template bank of ``mesh``, one render per class of ``symmetry`` (a symmetry meta), or None when
+        this predictor makes none (:meth:`_banks`)."""
+        return self.refiner.build_bank(mesh, symmetry) if self._banks(mesh) else None
 
     def _tta_views(self, mesh, transforms):
         """Views [T, V, 3, S, S] of the shape under each TTA transform, selected from one grid of renders
