@@ -88,6 +88,29 @@ def confidence_lines(syn: dict, lmo: dict, syn_no_ref: dict | None, lmo_no_ref: 
     return L + [""]
 
 
+def symmetry_lines(syn: dict) -> list[str]:
+    """The synthetic rows with each mesh's detected symmetry (SYM= of run_accuracy.sh), against the plain rows."""
+    if "mv-symmetry" not in syn:
+        return []
+    out = []
+    for key, plain, label in (("mv-symmetry", "mv", "the set above"), ("mv-far-symmetry", "mv-far", "seen from far")):
+        if key not in syn or plain not in syn:
+            continue
+        r, p = syn[key], syn[plain]
+        n_sym = len(r["symmetry"]["symmetric_meshes"])
+        per = ", ".join(f"{c} {f(p['per_category'][c]['acc_pi6'])} -> {f(r['per_category'][c]['acc_pi6'])}"
+                        for c in r["per_category"] if c in p["per_category"])
+        out.append(f"- {label}: {n_sym} of {r['testset']['n_meshes']} meshes detected symmetric; Ours (MV) "
+                   f"{f(p['overall']['acc_pi6'])}% / {f(p['overall']['median_err_deg'])} deg -> "
+                   f"**{f(r['overall']['acc_pi6'])}% / {f(r['overall']['median_err_deg'])} deg** (Acc_pi/6 per "
+                   f"category: {per})")
+    kinds = sorted({s["symmetry_kind"] for s in syn["mv-symmetry"]["samples"]} - {"none"})
+    return ["", "With each mesh's detected symmetry (`--symmetry auto`, the default of `pfs eval synthetic` since "
+            "session 23; `SYM=1` of run_accuracy.sh; the rows above use `--symmetry none`, the plain error): the "
+            "symmetric meshes' predictions use the symmetry and their error is the smallest over the truth's "
+            f"symmetric copies (docs/EVAL.md; kinds found: {', '.join(kinds) or 'none'}):", "", *out]
+
+
 def _weights_pair(report: dict) -> tuple:
     """(network sha256, refinement comparator sha256) of an eval report; a predict record has no comparator
     field, so its second item is None."""
@@ -136,7 +159,8 @@ def main(out_dir: str, earlier: str | None = None) -> None:
     for name in ("lmo-dev-main-only.json", "lmo-time-main-only.txt", "lmo-dev-no-tta.json", "lmo-time-no-tta.txt"):
         (RES / name).unlink(missing_ok=True)  # written by the session-6 version of run_accuracy.sh
     # optional: PC= and FAR= of run_accuracy.sh
-    for name in ("synthetic-pc.json", "synthetic-mv-far.json", "synthetic-mv-far-no-refine.json"):
+    for name in ("synthetic-pc.json", "synthetic-mv-far.json", "synthetic-mv-far-no-refine.json",
+                 "synthetic-mv-symmetry.json", "synthetic-mv-far-symmetry.json"):  # (and SYM=)
         if (src / name).exists():
             shutil.copy(src / name, RES / name)
         elif (RES / name).exists():
@@ -149,7 +173,7 @@ def main(out_dir: str, earlier: str | None = None) -> None:
 
     syn = {k: json.loads((RES / f"synthetic-{k}.json").read_text())
            for k in ("mv", "mv-no-refine", "mv-no-tta", "mv-random-shape", "mv-bf16", "baseline", "pc", "mv-far",
-                     "mv-far-no-refine")
+                     "mv-far-no-refine", "mv-symmetry", "mv-far-symmetry")
            if (RES / f"synthetic-{k}.json").exists()}
     lmo = json.loads((RES / "lmo-dev.json").read_text())
     # the Baseline on lmo-dev: a run of its own (run_accuracy.sh writes lmo-dev-baseline.json)
@@ -237,6 +261,7 @@ def main(out_dir: str, earlier: str | None = None) -> None:
                  f"{f(syn['mv-far-no-refine']['overall']['median_err_deg'])} deg." if "mv-far-no-refine" in syn else ".")]
         readme_rows.append(f"| Ours (MV), the same seen from far (weak perspective) | {f(fr['overall']['acc_pi6'])} | "
                            f"{f(fr['overall']['median_err_deg'])} |")
+    L += symmetry_lines(syn)
     if reused:
         L += ["", "Taken from the earlier run (`--earlier`), unchanged files of rows that do not refine (the "
               "Baseline and PC have no match encoder; the others run with `--no-refine`), so the refinement "

@@ -284,3 +284,91 @@ def test_detected_symmetries_give_the_true_symmetric_errors(tmp_path, name):
         e_true.append(symmetric_rotation_error_deg(R_pred, R_gt, pt))
         e_det.append(symmetric_rotation_error_deg(R_pred, R_gt, pd))
     np.testing.assert_allclose(e_det, e_true, atol=1.0 if true.continuous else 0.2)
+
+
+# --- eval synthetic --symmetry -----------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def symmetric_testset(tmp_path_factory):
+    """A tiny synthetic test set of a cylinder and a hexagonal prism (both with up "y", so their original frame is
+    not the normalised one) and an asymmetric procedural shape, with the two symmetric meshes' true groups."""
+    from pfs_cli.data.corpora import Manifest, MeshEntry, write_manifest
+    from pfs_cli.data.procedural import write_shape
+    from pfs_cli.evaluate.synthetic import build_synthetic_testset
+
+    root = tmp_path_factory.mktemp("symset")
+    groups = _true_groups()
+    entries = []
+    for name in ("cylinder", "hexagonal prism"):
+        path = root / f"{name.replace(' ', '_')}.ply"
+        groups[name][0].export(path)
+        entries.append(MeshEntry(name.replace(" ", "_"), "procedural", name, str(path), "y", "CC0", "sym", "novel"))
+    entries.append(MeshEntry("blob", "procedural", "seed 10", str(write_shape(10, root / "shapes")), "z", "CC0",
+                             "asym", "novel"))
+    man = write_manifest(Manifest("sym", entries), root / "m.json")
+    build_synthetic_testset([man], root / "ts", queries_per_mesh=4, image_size_px=64, view_size_px=32, workers=0,
+                            progress=False)
+    true = {e.id: groups[e.source][1] for e in entries[:2]}
+    return root / "ts", true
+
+
+def test_eval_synthetic_symmetry_modes_agree_with_the_true_groups(symmetric_testset, tmp_path):
+    import torch
+
+    from pfs_cli.evaluate.synthetic import evaluate_synthetic
+    from pfs_cli.model import ModelConfig, PoseNet
+
+    ts, true = symmetric_testset
+    torch.manual_seed(0)
+    model = PoseNet(ModelConfig(resnet_width=8, image_size_px=64, view_size_px=32, view_feature_dim=16,
+                                img_feature_dim=64, fusion_dims=[64, 32, 32]))
+    plain = evaluate_synthetic(model, ts, symmetry="none")
+    auto = evaluate_synthetic(model, ts, symmetry="auto")
+    given = evaluate_synthetic(model, ts, symmetry=true)
+    assert plain["symmetry"] == {"mode": "none", "symmetric_meshes": []}
+    assert auto["symmetry"] == {"mode": "auto", "symmetric_meshes": ["cylinder", "hexagonal_prism"]}
+    assert given["symmetry"]["mode"] == "file" and given["symmetry"]["symmetric_meshes"] == ["cylinder", "hexagonal_prism"]
+    for a, p, g in zip(auto["samples"], plain["samples"], given["samples"]):
+        assert p["err_deg"] == p["plain_err_deg"] and p["symmetry_kind"] == "none"
+        if a["mesh"] == "blob":  # not symmetric: the same prediction and error as without symmetry
+            assert a["symmetry_kind"] == "none" and a["pred_deg"] == p["pred_deg"] and a["err_deg"] == p["err_deg"]
+            continue
+        assert a["symmetry_kind"] != "none" and a["err_deg"] <= a["plain_err_deg"] + 1e-6
+        # detected and true groups: the same canonical answer and error (a continuous axis sampled in the metric)
+        assert abs(a["err_deg"] - g["err_deg"]) < 1.5
+    errs = lambda r, m: [s["err_deg"] for s in r["samples"] if s["mesh"] == m]  # noqa: E731
+    assert max(errs(auto, "cylinder")) <= 90.0 + 1e-6  # any answer is within 90 deg of a member of a round flip-symmetric class
+    assert auto["overall"]["acc_pi6"] == given["overall"]["acc_pi6"]
+
+
+def test_the_synthetic_metric_group_maps_the_normalised_mesh_onto_itself(symmetric_testset):
+    """The metric's members are turned into the normalised frame of the set's angles (a cylinder loaded with up
+    "y" lies along the normalised x or y axis): each maps the normalised mesh's vertices onto its surface."""
+    from pfs_cli.evaluate.synthetic import _mesh_symmetry
+    from pfs_cli.evaluate.metrics import closest_point_distances
+    from pfs_cli.mesh import load_mesh
+
+    ts, _ = symmetric_testset
+    entries = {e["id"]: e for e in json.loads((ts / "testset_manifest.json").read_text())["entries"]}
+    for mesh_id in ("cylinder", "hexagonal_prism"):
+        mesh = load_mesh(entries[mesh_id]["path"], up="y")
+        meta, pairs = _mesh_symmetry("auto", mesh_id, mesh)
+        assert meta is not None and pairs
+        V = np.asarray(mesh.vertices, dtype=np.float64)  # normalised: unit bounding sphere about the origin
+        dense = np.asarray(trimesh.Trimesh(V, mesh.faces).sample(20000, seed=0))
+        for R, _t in pairs[:: max(1, len(pairs) // 12)]:
+            assert closest_point_distances(V @ R.T, dense).max() < 0.05
+        turned = axis_angle_to_rotation([0, 0, 1], 90.0) if mesh_id == "cylinder" else None
+        if turned is not None:  # a turn about the normalised z is not a member: the frames are really different
+            assert closest_point_distances(V @ turned.T, dense).max() > 0.2
+
+
+def test_eval_synthetic_symmetry_file_problems_are_one_line(symmetric_testset, tmp_path):
+    ts, _ = symmetric_testset
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"cylinder": {"symmetries_continuous": [{"axis": [0, 0]}]}}))
+    for arg in (bad, tmp_path / "missing.json"):
+        res = run("eval", "synthetic", ts, "--symmetry", arg)
+        assert res.exit_code == 1 and "Traceback" not in res.output and len(res.output.strip().splitlines()) == 1
+        assert str(arg.name) in res.output

@@ -111,6 +111,10 @@ def eval_synthetic_cmd(
     tta_passes: TtaPassesOpt = None,
     refine: RefineOpt = True,
     bf16: Bf16Opt = False,
+    symmetry: Annotated[str, typer.Option("--symmetry", help="Symmetric meshes: auto (each mesh's symmetry detected), "
+                                          "none (plain error, as the recorded synthetic rows before session 23), or "
+                                          "a JSON FILE {mesh_id: {symmetries_continuous, symmetries_discrete}}: the "
+                                          "predictions and the error use it.")] = "auto",
     as_json: JsonOpt = False,
 ):
     """Acc_pi/6 and MedErr on a synthetic test set of held-out meshes, per category and mean."""
@@ -119,12 +123,13 @@ def eval_synthetic_cmd(
     from ..weights import DEFAULT_WEIGHTS_NAME
 
     tta_arg = predictor_tta(tta, tta_passes)  # a bad count: one line, before the work
+    sym_mode = symmetry_option(symmetry, per_object=True, key=str)  # a bad FILE: one line, before the weights load
     if out is not None:
         from ..io import check_output_dir
 
         check_output_dir(out, "--out")
     rep = evaluate_synthetic(weights or DEFAULT_WEIGHTS_NAME, testset, out_dir=out, bf16=bf16, limit=limit,
-                             random_shape=random_shape, tta=tta_arg, refine=refine)
+                             random_shape=random_shape, tta=tta_arg, refine=refine, symmetry=sym_mode)
     if as_json:
         print(json.dumps(rep))
     else:

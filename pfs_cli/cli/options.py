@@ -160,11 +160,12 @@ def parse_distance(text: str | None) -> tuple[float, float] | None:
         raise PfsError(f"--distance {text!r}: {e}; give MIN,MAX in bounding-sphere radii") from None
 
 
-def symmetry_option(text: str, per_object: bool = False):
-    """``--symmetry``: "auto", "none", or the FILE's symmetries (one line per problem, before any work)."""
+def symmetry_option(text: str, per_object: bool = False, key=int):
+    """``--symmetry``: "auto", "none", or the FILE's symmetries (one line per problem, before any work);
+    ``per_object``: a file of objects keyed by ``key`` (int: BOP obj_ids, str: mesh ids)."""
     from ..predict.symmetric import parse_mode
 
-    return parse_mode(text, per_object=per_object)
+    return parse_mode(text, per_object=per_object, key=key)
 
 
 def pct(v):

@@ -112,7 +112,8 @@ def _load_testset(testset_dir: Path):
 
 def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | os.PathLike | None = None,
                        batch_size: int = 32, device: str = "cpu", bf16: bool = False, limit: int | None = None,
-                       random_shape: bool = False, tta: bool | int | list | tuple = False, refine: bool = False) -> dict:
+                       random_shape: bool = False, tta: bool | int | list | tuple = False, refine: bool = False,
+                       symmetry="none") -> dict:
     """Run ``weights`` (a name, a path, or a PoseNet) on the test set; write report.json / report.md.
 
     The samples are the set's query crops, already at the crop size (resized to the weights' input size
@@ -130,6 +131,13 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     sample's mesh (the other mesh with ``random_shape``), for models that have the match encoder;
     the report's ``refine`` says whether it ran. Without a box or intrinsics, its camera distance is
     the refinement's default.
+    ``symmetry`` (issue 30): ``"none"`` (the plain geodesic error, predictions without symmetry), ``"auto"`` (each
+    mesh's symmetry detected, :func:`pfs_cli.symmetry.detect_symmetries`), or ``{mesh id: Symmetries}`` (a FILE's;
+    meshes absent from it have none): the predictions use the shape's symmetry (one canonical member, the
+    quotient search: :mod:`pfs_cli.predict.symmetric`) and the error is the smallest over the sample's mesh's
+    symmetric copies of the truth (:func:`pfs_cli.evaluate.metrics.symmetric_rotation_error_deg`); each sample's
+    record says its mesh's ``symmetry_kind`` and its ``plain_err_deg``, and the report ``symmetry`` the mode and
+    how many meshes were symmetric.
 
     Returns the report dict: ``overall`` {acc_pi6, median_err_deg, n}, ``per_category``
     {cat: {...}}, ``mean_over_categories`` {acc_pi6, median_err_deg}, weights id, test set info,
@@ -141,7 +149,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     from ..pose import Viewpoint, geodesic_error_deg, viewpoint_to_rotation
     from ..predict.predictor import Predictor
     from .confidence import confidence_metrics, write_confidence_figures
-    from .metrics import acc_pi6, median_error
+    from .metrics import acc_pi6, median_error, symmetric_rotation_error_deg
     from .runner import Method, Sample, run
 
     tdir = Path(testset_dir)
@@ -167,18 +175,28 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     if random_shape and len(items) > 1:
         shift = int(np.random.default_rng(0).integers(1, len(items)))
         shape_of = {it: items[(k + shift) % len(items)] for k, it in enumerate(items)}
-    if predictor.refine:
+    if predictor.refine or symmetry != "none":
         entries = {e["id"]: e for e in json.loads((tdir / "testset_manifest.json").read_text())["entries"]}
     embeddings: dict = {}  # mesh index -> its embedding (with refinement, it holds the mesh: those of one batch)
+    symmetries: dict = {}  # mesh index -> (its symmetry meta or None, the metric's pairs in the norm frame)
+
+    def load(it: int):
+        from ..mesh import load_mesh
+
+        e = entries[str(ts["ids"][it])]
+        return load_mesh(e["path"], up=e["up"])
+
+    def symmetry_of(it: int, mesh=None):
+        if it not in symmetries:
+            symmetries[it] = _mesh_symmetry(symmetry, str(ts["ids"][it]), mesh if mesh is not None else
+                                            (load(it) if symmetry != "none" else None))
+        return symmetries[it]
 
     def embedding(it: int):
         if it not in embeddings:
-            mesh = None
-            if predictor.refine:
-                from ..mesh import load_mesh
-
-                e = entries[str(ts["ids"][it])]
-                mesh = load_mesh(e["path"], up=e["up"])
+            # the mesh: for the refinement, and for a symmetry (its meta is in the mesh's original frame)
+            mesh = load(it) if predictor.refine or symmetry != "none" else None
+            sym_meta = symmetry_of(it, mesh)[0]
             if mc.encoder == "none":
                 embeddings[it] = predictor.embed_inputs(mesh)
             else:
@@ -191,6 +209,10 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
                         pts = z["points"].astype(np.float32)
                         sel = np.random.default_rng(it).choice(len(pts), mc.n_points, replace=len(pts) < mc.n_points)
                         embeddings[it] = predictor.embed_inputs(mesh, points=pts[sel])
+            if sym_meta is not None:  # the predictions report one canonical member and search the quotient
+                embeddings[it].meta["symmetry"] = sym_meta
+            if not predictor.refine:  # its normalisation is in the meta; the mesh is not kept
+                embeddings[it].mesh = None
         return embeddings[it]
 
     def batches():
@@ -210,10 +232,14 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
         vp, r = est.viewpoint, est.refinement
         pred = [float(vp.azimuth_deg), float(vp.elevation_deg), float(vp.inplane_deg)]
         network = pred if r is None else [float(r["network_viewpoint"][k]) for k in ("azimuth", "elevation", "inplane")]
-        err = geodesic_error_deg(viewpoint_to_rotation(Viewpoint(*pred)),
-                                 viewpoint_to_rotation(Viewpoint(*(float(x) for x in sample.truth))))
+        R_pred = viewpoint_to_rotation(Viewpoint(*pred))
+        R_true = viewpoint_to_rotation(Viewpoint(*(float(x) for x in sample.truth)))
+        sym_meta, pairs = symmetry_of(sample.shape)  # the sample's own mesh's (also with random_shape)
+        plain = geodesic_error_deg(R_pred, R_true)
+        err = symmetric_rotation_error_deg(R_pred, R_true, pairs) if pairs else plain
         return {"pred_deg": pred, "network_pred_deg": network, "refine_start": None if r is None else r["start"],
-                "err_deg": float(err), "confidence": dict(est.confidence),
+                "err_deg": float(err), "plain_err_deg": float(plain),
+                "symmetry_kind": "none" if sym_meta is None else sym_meta["kind"], "confidence": dict(est.confidence),
                 "confidence_features": est.confidence_features}
 
     t0 = time.perf_counter()
@@ -230,6 +256,9 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     report = {
         "weights": wid,
         "random_shape": bool(random_shape),
+        # the symmetry mode, and the meshes whose symmetry the predictions and the error used
+        "symmetry": {"mode": symmetry if isinstance(symmetry, str) else "file",
+                     "symmetric_meshes": sorted(str(ts["ids"][it]) for it, (m, _) in symmetries.items() if m)},
         "tta": predictor.tta,
         "tta_transforms": [list(t) for t in predictor.transforms],
         "refine": predictor.refine,
@@ -257,6 +286,21 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     return report
 
 
+def _mesh_symmetry(mode, mesh_id: str, mesh) -> tuple[dict | None, tuple]:
+    """A test mesh's symmetry under an :func:`evaluate_synthetic` ``symmetry`` mode: (its embedding's ``symmetry``
+    meta, or None when it has none; the metric's (R, t) pairs in the norm frame, the frame of the set's angles)."""
+    from ..symmetry import detect_symmetries, symmetry_meta
+    from .bop_format import symmetry_pairs
+
+    if mode == "none" or mesh is None:
+        return None, ()
+    sym, source = (detect_symmetries(mesh), "detected") if mode == "auto" else (mode.get(mesh_id), "file")
+    if sym is None or not sym.is_symmetric:
+        return None, ()
+    Ru = np.asarray(mesh.R_orig2canon, dtype=np.float64)  # a member R of the original frame is Ru R Ru^T here
+    return symmetry_meta(sym, source), tuple((Ru @ R @ Ru.T, t) for R, t in symmetry_pairs(sym))
+
+
 def synthetic_report_markdown(report: dict) -> str:
     """report.md of a synthetic test-set evaluation: Acc_pi/6 and MedErr per category."""
     lines = [
@@ -264,7 +308,9 @@ def synthetic_report_markdown(report: dict) -> str:
         "",
         f"Weights: `{report['weights']['name']}` (sha256 {str(report['weights']['sha256'])[:12]}), "
         f"encoder {report['model_config']['encoder']}. Test set: {report['testset']['n_samples']} samples of "
-        f"{report['testset']['n_meshes']} held-out meshes (seed {report['testset']['seed']}).",
+        f"{report['testset']['n_meshes']} held-out meshes (seed {report['testset']['seed']}). Symmetry: "
+        f"{report['symmetry']['mode']} ({len(report['symmetry']['symmetric_meshes'])} meshes symmetric: their "
+        "predictions and errors use it).",
         "",
         "| category | n | Acc_pi/6 (%) | MedErr (deg) |",
         "|---|---|---|---|",

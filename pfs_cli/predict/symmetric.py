@@ -46,10 +46,11 @@ class SymmetryError(PfsError):
     """A symmetry file or field that cannot be used."""
 
 
-def read_symmetry_file(path, per_object: bool = False):
+def read_symmetry_file(path, per_object: bool = False, key=int):
     """``--symmetry FILE``: a JSON object with the two BOP keys (one mesh), or with ``per_object``
     ``{obj_id: {symmetries_continuous, symmetries_discrete}}`` (a models_info-like file) ->
-    a :class:`pfs_cli.symmetry.Symmetries` or ``{obj_id: Symmetries}``. Problems: one SymmetryError line."""
+    a :class:`pfs_cli.symmetry.Symmetries` or ``{obj_id: Symmetries}``; ``key``: the objects' key type (int:
+    BOP's obj_ids; str: a synthetic test set's mesh ids). Problems: one SymmetryError line."""
     from ..symmetry import Symmetries
 
     path = Path(path)
@@ -77,20 +78,20 @@ def read_symmetry_file(path, per_object: bool = False):
     out = {}
     for k, v in data.items():
         try:
-            oid = int(k)
+            oid = key(k)
         except ValueError:
             raise SymmetryError(f"{path}: object key {k!r} is not an integer obj_id") from None
         out[oid] = one(v, f"object {oid}: ")
     return out
 
 
-def parse_mode(text: str | None, per_object: bool = False):
+def parse_mode(text: str | None, per_object: bool = False, key=int):
     """``--symmetry``: ``"auto"``, ``"none"``, or the file's Symmetries (``{obj_id: Symmetries}`` with
-    ``per_object``)."""
+    ``per_object``, keys of type ``key``)."""
     text = "auto" if text is None else str(text)
     if text in ("auto", "none"):
         return text
-    return read_symmetry_file(text, per_object=per_object)
+    return read_symmetry_file(text, per_object=per_object, key=key)
 
 
 def resolve(mode, mesh) -> dict | None:
