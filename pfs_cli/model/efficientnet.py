@@ -33,9 +33,17 @@ BN_MOMENTUM = 0.01
 
 
 class SameConv2d(nn.Conv2d):
-    """Conv2d with TensorFlow 'SAME' padding (extra pixel right/bottom when the total is odd)."""
+    """Conv2d with TensorFlow 'SAME' padding (extra pixel right/bottom when the total is odd).
+
+    At stride 1 with an odd kernel the padding is (k - 1) / 2 on every side whatever the size, so the convolution
+    pads by itself: the same numbers to the bit as an explicit pad, without the padded copy (the views' encoding
+    886 -> 668 ms, the localiser's largest feature map 1262 -> 1142 ms on 2 AVX2 cores: benchmarks/trials.md,
+    session 23)."""
 
     def forward(self, x: Tensor) -> Tensor:
+        if self.stride == (1, 1) and self.kernel_size[0] % 2 == 1 and self.kernel_size[1] % 2 == 1:
+            pad = ((self.kernel_size[0] - 1) // 2, (self.kernel_size[1] - 1) // 2)
+            return F.conv2d(x, self.weight, self.bias, 1, pad, self.dilation, self.groups)
         pads = []
         for size, k, s in zip(x.shape[-1:-3:-1], self.kernel_size[::-1], self.stride[::-1]):
             total = max((math.ceil(size / s) - 1) * s + k - size, 0)
