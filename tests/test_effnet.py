@@ -145,3 +145,44 @@ def test_training_with_imagenet_init_and_bn_eval(tmp_path):
     assert log == {"step": 0, "imagenet_init": 1}
     with pytest.raises(TrainError, match="no EfficientNet"):
         init_imagenet(PoseNet(ModelConfig(resnet_width=8)))
+
+
+def _random_bn_statistics(model):
+    g = torch.Generator().manual_seed(3)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.copy_(torch.randn(m.num_features, generator=g) * 0.3)
+            m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+            m.weight.data.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+            m.bias.data.copy_(torch.randn(m.num_features, generator=g) * 0.1)
+
+
+def test_folded_batch_norms_give_the_same_outputs():
+    """The fast inference path folds each batch norm into its convolution: a whole pose network (ResNet query
+    encoder, EfficientNet match trunk) and a comparator give the same outputs (to 1e-4 of their scale), with no
+    BatchNorm2d left; a model in training mode is refused."""
+    import copy
+
+    from pfs_cli.model import PoseNet, fold_batch_norms
+    from pfs_cli.model.encoders import MatchComparator
+
+    torch.manual_seed(0)
+    net = PoseNet(tiny_match_config())
+    _random_bn_statistics(net)
+    with pytest.raises(ValueError, match="eval mode"):
+        fold_batch_norms(copy.deepcopy(net))
+    net.eval()
+    cmp = MatchComparator.from_match_encoder(net.match_encoder, first_block=11).eval()
+    _random_bn_statistics(cmp)
+    folded, folded_cmp = fold_batch_norms(copy.deepcopy(net)), fold_batch_norms(copy.deepcopy(cmp))
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in [*folded.modules(), *folded_cmp.modules()])
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())  # a copy was folded, not the original
+    images, views = torch.rand(2, 3, 32, 32), torch.rand(2, net.config.n_views, 3, 32, 32)
+    crops = torch.rand(3, 3, 64, 64)
+    with torch.no_grad():
+        for a, b in ((net(images, shape=views), folded(images, shape=views)),
+                     (cmp(net.match_encoder, crops), folded_cmp(folded.match_encoder, crops))):
+            for k in (a if isinstance(a, dict) else {"out": a}):
+                x, y = (a[k], b[k]) if isinstance(a, dict) else (a, b)
+                assert torch.allclose(x, y, rtol=1e-4, atol=1e-4 * max(1.0, float(x.abs().max()))), k
+    fold_batch_norms(folded)  # folding twice changes nothing

@@ -156,7 +156,7 @@ def evaluate_synthetic(weights, testset_dir: str | os.PathLike, out_dir: str | o
     ts = _load_testset(tdir)
     info = json.loads((tdir / "testset.json").read_text())
     predictor = Predictor(weights, device=device, bf16=bf16, batch_size=batch_size, refine=refine,
-                          tta=tta, channels_last=False)
+                          tta=tta, fast=False)
     wid = {k: predictor.weights_id[k] for k in ("name", "sha256")}
     mc = predictor.config
     cc = load_cache_config(tdir / "cache")

@@ -8,6 +8,7 @@ from .decode import (
     starmap_to_pfs_deg,
     targets_from_angles,
 )
+from .efficientnet import fold_batch_norms
 from .encoders import ImageEncoder, MultiViewEncoder, PointNetEncoder
 from .posenet import (
     IMAGENET_MEAN,
@@ -36,6 +37,7 @@ __all__ = [
     "autocast_context",
     "blender_view_to_pfs_deg",
     "decode_viewpoints",
+    "fold_batch_norms",
     "normalise_images",
     "pose_loss",
     "starmap_to_pfs_deg",

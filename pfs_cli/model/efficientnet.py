@@ -57,6 +57,32 @@ def _bn(channels: int) -> nn.BatchNorm2d:
     return nn.BatchNorm2d(channels, eps=BN_EPS, momentum=BN_MOMENTUM)
 
 
+def fold_pairs(module: nn.Module, pairs) -> None:
+    """Fold each ``(conv, batch norm)`` attribute pair of ``module`` (eval mode) into one convolution with a
+    bias, the batch norm replaced by an identity: ``bn(conv(x))`` unchanged but for rounding, one pass fewer
+    over the feature map. Pairs already folded (or absent) are left."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for conv, bn in pairs:
+        if hasattr(module, conv) and isinstance(getattr(module, bn, None), nn.BatchNorm2d):
+            setattr(module, conv, fuse_conv_bn_eval(getattr(module, conv), getattr(module, bn)))
+            setattr(module, bn, nn.Identity())
+
+
+def fold_batch_norms(model: nn.Module) -> nn.Module:
+    """Inference only: fold the batch norms of every EfficientNet and ResNet part of ``model`` (in eval mode)
+    into their convolutions, in place (each part's ``fold_batch_norms``). The outputs agree with the unfolded
+    model's to about 1e-6 relative; the state dict's keys change (no ``_bn*`` / ``bn*`` entries), so a folded
+    model is not saved or trained. On 2 AVX2 cores: views' encoding 668 -> 613 ms, the bank's batches 568 ->
+    477, the localiser's largest feature map 1142 -> 942 (benchmarks/trials.md, session 23)."""
+    if model.training:
+        raise ValueError("fold_batch_norms: the model must be in eval mode (batch norms with running statistics)")
+    for m in list(model.modules()):
+        if hasattr(m, "fold_batch_norms"):
+            m.fold_batch_norms()
+    return model
+
+
 class MBConv(nn.Module):
     """Inverted residual: 1x1 expand, depthwise kxk, 1x1 project (residual if shapes match)."""
 
@@ -71,6 +97,10 @@ class MBConv(nn.Module):
         self._project_conv = SameConv2d(mid, c_out, 1, bias=False)
         self._bn2 = _bn(c_out)
         self.residual = stride == 1 and c_in == c_out
+
+    def fold_batch_norms(self) -> None:
+        """Inference only (eval mode): each batch norm folded into its convolution (:func:`fold_batch_norms`)."""
+        fold_pairs(self, [("_expand_conv", "_bn0"), ("_depthwise_conv", "_bn1"), ("_project_conv", "_bn2")])
 
     def forward(self, x: Tensor) -> Tensor:
         y = x
@@ -112,6 +142,10 @@ class EfficientNetLite0(nn.Module):
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+
+    def fold_batch_norms(self) -> None:
+        """Inference only: the stem's and head's batch norms folded (the blocks fold their own)."""
+        fold_pairs(self, [("_conv_stem", "_bn0"), ("_conv_head", "_bn1")])
 
     @property
     def blocks(self) -> nn.Sequential:

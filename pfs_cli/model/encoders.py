@@ -164,9 +164,14 @@ class MatchComparator(nn.Module):
 
     @classmethod
     def from_match_encoder(cls, encoder: SpatialMatchEncoder, first_block: int = 11) -> MatchComparator:
-        """A comparator that starts as the encoder itself (copies of its blocks), for fine-tuning."""
+        """A comparator that starts as the encoder itself (copies of its blocks), for fine-tuning; of an encoder
+        whose batch norms are folded (:func:`pfs_cli.model.fold_batch_norms`: the fast inference path) the copies
+        are folded too."""
+        import copy
+
         m = cls(first_block)
-        m.top.load_state_dict(nn.Sequential(*list(encoder.net.blocks)[first_block:]).state_dict())
+        m.top = copy.deepcopy(nn.Sequential(*list(encoder.net.blocks)[first_block:]))
+        m.top.requires_grad_(True)  # trainable like new blocks, even when the encoder is frozen
         return m
 
     def bottom(self, encoder: SpatialMatchEncoder, trunk_input: Tensor) -> Tensor:

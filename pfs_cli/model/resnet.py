@@ -39,6 +39,15 @@ class BasicBlock(nn.Module):
                 nn.BatchNorm2d(out_channels),
             )
 
+    def fold_batch_norms(self) -> None:
+        """Inference only: each batch norm folded into its convolution
+        (:func:`pfs_cli.model.efficientnet.fold_batch_norms`)."""
+        from .efficientnet import fold_pairs
+
+        fold_pairs(self, [("conv1", "bn1"), ("conv2", "bn2")])
+        if self.downsample is not None and isinstance(self.downsample[-1], nn.BatchNorm2d):
+            fold_pairs(self.downsample, [("0", "1")])
+
     def forward(self, x: Tensor) -> Tensor:
         """[B, C_in, H, W] -> [B, C_out, H / stride, W / stride]."""
         identity = x if self.downsample is None else self.downsample(x)
@@ -85,6 +94,12 @@ class ResNet18(nn.Module):
             elif isinstance(m, nn.BatchNorm2d):
                 nn.init.ones_(m.weight)
                 nn.init.zeros_(m.bias)
+
+    def fold_batch_norms(self) -> None:
+        """Inference only: the stem's batch norm folded (the blocks fold their own)."""
+        from .efficientnet import fold_pairs
+
+        fold_pairs(self, [("conv1", "bn1")])
 
     def forward_features(self, x: Tensor) -> Tensor:
         """[B, 3, H, W] -> pooled features [B, 8 * base_width]."""

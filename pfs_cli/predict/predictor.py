@@ -59,13 +59,15 @@ class Predictor:
     """Weights loaded once; ``embed_mesh`` then ``predict`` as often as needed."""
 
     def __init__(self, weights=None, device: str = "cpu", bf16: bool = False, batch_size: int = 32,
-                 tta: bool | int | tuple | list = True, refine: bool = True, channels_last: bool = True,
+                 tta: bool | int | tuple | list = True, refine: bool = True, fast: bool = True,
                  refine_translation: bool = False):
         """``weights``: a name or path (:func:`pfs_cli.weights.load_weights`), or an in-memory PoseNet (tests,
-        benchmarks: no file, no comparator; put in eval mode, and with ``channels_last`` in that format, in place).
-        ``channels_last``: run the networks in that memory format (faster convolutions on CPU); the results
-        differ from the default format's in the last bits (1e-6 deg), so the synthetic evaluation, whose
-        recorded numbers were made in the default format, turns it off."""
+        benchmarks: no file, no comparator; put in eval mode, and with ``fast`` in channels-last format, in place).
+        ``fast``: the fast inference path: the networks in channels-last memory format (faster convolutions on
+        CPU) and, for weights this predictor loads itself (an in-memory model keeps its layers), each batch norm
+        folded into its convolution (:func:`pfs_cli.model.fold_batch_norms`); the results differ from the plain
+        path's in the last bits (1e-6 relative), so the synthetic evaluation, whose recorded numbers were made on
+        the plain path, turns it off."""
         from ..model import PoseNet
         from ..weights import LoadedWeights, load_weights
 
@@ -77,9 +79,12 @@ class Predictor:
             lw = load_weights(weights, device=device)
         import torch
 
-        fmt = lambda net: net.to(memory_format=torch.channels_last) if channels_last else net  # noqa: E731
-        self.model, self.config, self.device = fmt(lw.model), lw.config, device
-        self.comparator = None if lw.comparator is None else fmt(lw.comparator)  # the refinement's, if named
+        from ..model import fold_batch_norms
+
+        fold = fold_batch_norms if fast and lw.path is not None else (lambda net: net)
+        fmt = lambda net: net.to(memory_format=torch.channels_last) if fast else net  # noqa: E731
+        self.model, self.config, self.device = fmt(fold(lw.model.eval())), lw.config, device
+        self.comparator = None if lw.comparator is None else fmt(fold(lw.comparator.eval()))  # the refinement's
         self.comparator_sha256 = lw.comparator_sha256
         self.calibration = lw.calibration  # confidence.overall's (pfs_cli.predict.confidence), or None
         prov = lw.manifest.get("provenance", {}) or {}
