@@ -186,3 +186,29 @@ def test_folded_batch_norms_give_the_same_outputs():
                 x, y = (a[k], b[k]) if isinstance(a, dict) else (a, b)
                 assert torch.allclose(x, y, rtol=1e-4, atol=1e-4 * max(1.0, float(x.abs().max()))), k
     fold_batch_norms(folded)  # folding twice changes nothing
+
+
+def test_in_place_activations_keep_outputs_and_gradients():
+    """MBConv writes its activations and residual sum in place: outputs and training gradients equal an
+    out-of-place reference of the same block."""
+    from pfs_cli.model.efficientnet import MBConv
+
+    def reference(block, x):
+        y = F.relu6(block._bn0(block._expand_conv(x)))
+        y = F.relu6(block._bn1(block._depthwise_conv(y)))
+        return x + block._bn2(block._project_conv(y))
+
+    torch.manual_seed(0)
+    block = MBConv(8, 8, 6, 3, 1).train()
+    assert block.residual
+    x1 = torch.randn(2, 8, 9, 9, requires_grad=True)
+    x2 = x1.detach().clone().requires_grad_(True)
+    out = block(x1)
+    out.square().sum().backward()
+    g1 = [p.grad.clone() for p in block.parameters()]
+    block.zero_grad()
+    ref = reference(block, x2)
+    ref.square().sum().backward()
+    assert torch.allclose(out, ref, atol=1e-6)
+    assert torch.allclose(x1.grad, x2.grad, atol=1e-6)
+    assert all(torch.allclose(a, p.grad, atol=1e-6) for a, p in zip(g1, block.parameters()))
