@@ -218,8 +218,11 @@ class Predictor:
         if cfg.encoder == "mv" and self.tta:
             meta["tta"] = [[s, f] for s, f in self.transforms]
         if cfg.encoder != "none":
+            # views: one test-time pass's set at a time (the match trunk's activations of all 8 passes' 192 views at
+            # once held ~0.3 GB more at the peak; the rows are independent)
+            chunks = [x[k : k + 1] for k in range(len(x))] if cfg.encoder == "mv" else [x]
             with torch.inference_mode(), self._autocast():
-                feature = self.model.encode_shape(x.to(self.device)).float().cpu().numpy()
+                feature = torch.cat([self.model.encode_shape(c.to(self.device)).float().cpu() for c in chunks]).numpy()
             feature = feature if "tta" in meta else feature[0]
         return ShapeEmbedding(feature, meta, mesh=mesh)  # the bank: templates_for, once the symmetry is set
 
