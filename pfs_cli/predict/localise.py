@@ -167,6 +167,10 @@ class Localiser:
         lo = self.refiner.crop_context * self.cfg.min_object_px
         return float(score) + self.cfg.size_prior_per_octave * float(np.log2(max(side, 1e-6) / lo))
 
+    def place_rank(self, place) -> float:
+        """The rank of a place ``(score, square region, ...)``: :meth:`rank` of its score and the region's side."""
+        return self.rank(place[0], place[1][2])
+
     def scales(self, width: int, height: int) -> list[float]:
         """Region sides (px) of the proposal stage: from the smallest object's region to the shorter side."""
         lo = self.refiner.crop_context * self.cfg.min_object_px
@@ -196,7 +200,7 @@ class Localiser:
             for (i, j), s in np.ndenumerate(best):
                 if (j * stride_px + self.input_px) / f <= image.width + 1 and (i * stride_px + self.input_px) / f <= image.height + 1:
                     out.append((float(s), (j * stride_px / f, i * stride_px / f, side, side)))
-        out.sort(key=lambda t: -self.rank(t[0], t[1][2]))
+        out.sort(key=lambda t: -self.place_rank(t))
         return out
 
     def silhouettes(self, bank, mesh) -> np.ndarray | None:
@@ -267,17 +271,17 @@ class Localiser:
         scores, tmpl = self._crop_scores(image, regions, bank_t)
         n_crops = len(regions)
         places = [(float(scores[k]), regions[k], int(tmpl[k])) for k in range(len(regions))]
-        places.sort(key=lambda t: -self.rank(t[0], t[1][2]))
+        places.sort(key=lambda t: -self.place_rank(t))
         moved = []
         for s, r, t in places[: cfg.refine_top]:
             (s, r, t), n = self._local_search(image, bank_t, s, r, t)
             n_crops += n
             moved.append((s, r, t))
-        places = sorted(moved + places[cfg.refine_top :], key=lambda t: -self.rank(t[0], t[1][2]))
+        places = sorted(moved + places[cfg.refine_top :], key=lambda t: -self.place_rank(t))
         best_s, best_r, best_t = places[0]
         distinct = [p for p in places[1:] if box_iou(p[1], best_r) < cfg.distinct_iou]
         runner = distinct[0][0] if distinct else None
-        rank_gap = None if not distinct else self.rank(best_s, best_r[2]) - self.rank(distinct[0][0], distinct[0][1][2])
+        rank_gap = None if not distinct else self.place_rank(places[0]) - self.place_rank(distinct[0])
         box, vp = self._object_box(bank, mesh, best_t, best_r, image.width, image.height)
         reported = [(best_s, best_r, best_t)]
         for p in distinct:
@@ -289,8 +293,8 @@ class Localiser:
         if best_s < cfg.min_score:
             reason = f"no place looks like the mesh: best score {best_s:.3f} < {cfg.min_score}"
         elif rank_gap is not None and rank_gap < cfg.min_margin:
-            best_rank = self.rank(best_s, best_r[2])
-            close = sum(1 for p in distinct if best_rank - self.rank(p[0], p[1][2]) < cfg.min_margin) + 1
+            best_rank = self.place_rank(places[0])
+            close = sum(1 for p in distinct if best_rank - self.place_rank(p) < cfg.min_margin) + 1
             reason = (f"ambiguous: {close} places score within {cfg.min_margin} of the best "
                       f"({best_s:.3f} vs {runner:.3f})")
         return Localisation(box, best_r, best_s, reason is None, reason, runner, cands, vp, len(windows), n_crops,
@@ -419,13 +423,8 @@ def clip_box(bbox_xywh, width: int, height: int, min_side: float = 2.0) -> tuple
 
 def bank_for_localising(predictor, embedding, mesh):
     """The template bank to localise with: the embedding's when it fits the predictor's refiner, else built
-    now from ``mesh`` and kept on the embedding (also when refinement is off)."""
-    from .templates import bank_fits
-
-    sym = embedding.meta.get("symmetry")
-    if embedding.templates is None or not bank_fits(embedding.templates, predictor.refiner, sym):
-        embedding.templates = predictor.refiner.build_bank(mesh, sym)
-    return embedding.templates
+    now from ``mesh`` and kept on the embedding (also when refinement is off: :meth:`Predictor.templates_for`)."""
+    return predictor.templates_for(embedding, mesh, even_unrefined=True)
 
 
 def draw_box(image, bbox_xywh, colour=(255, 200, 0), width: int | None = None):

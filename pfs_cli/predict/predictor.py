@@ -156,7 +156,7 @@ class Predictor:
         with ThreadPoolExecutor(max_workers=1) as worker:
             job = worker.submit(self._embed, x, mesh)
             found = resolve(symmetry, mesh)  # numpy, while the views encode
-            bank = self._make_bank(mesh, found) if templates else None
+            bank = self.refiner.build_bank(mesh, found) if templates and self._banks(mesh) else None
             emb = job.result()
         if found is not None:
             emb.meta["symmetry"] = found
@@ -226,26 +226,23 @@ class Predictor:
             feature = feature if "tta" in meta else feature[0]
         return ShapeEmbedding(feature, meta, mesh=mesh)  # the bank: templates_for, once the symmetry is set
 
-    def templates_for(self, emb: ShapeEmbedding, mesh):
+    def templates_for(self, emb: ShapeEmbedding, mesh, even_unrefined: bool = False):
         """The embedding's template bank when this predictor refines with one: the one it holds if it fits
         this refinement (:func:`pfs_cli.predict.templates.bank_fits`), else made now from ``mesh`` and kept on
-        it. None when refinement is off or climbs instead (refine setting ``search: climb``)."""
-        if not self._banks(mesh):
+        it. None when refinement is off or climbs instead (refine setting ``search: climb``), unless
+        ``even_unrefined`` (the finder's bank, :mod:`pfs_cli.predict.localise`); always None without a mesh."""
+        if mesh is None or not (even_unrefined or self._banks(mesh)):
             return None
         from .templates import bank_fits
 
-        if emb.templates is None or not bank_fits(emb.templates, self.refiner, emb.meta.get("symmetry")):
-            emb.templates = self._make_bank(mesh, emb.meta.get("symmetry"))
+        sym = emb.meta.get("symmetry")
+        if emb.templates is None or not bank_fits(emb.templates, self.refiner, sym):
+            emb.templates = self.refiner.build_bank(mesh, sym)  # one render per symmetry class
         return emb.templates
 
     def _banks(self, mesh) -> bool:
         """Whether this predictor refines ``mesh`` by a template bank (refinement on, ``search: bank``, a mesh)."""
         return self.refine and self.refine_config.search == "bank" and mesh is not None
-
-    def _make_bank(self, mesh, symmetry: dict | None):
-        """A new template bank of ``mesh``, one render per class of ``symmetry`` (a symmetry meta), or None when
-        this predictor makes none (:meth:`_banks`)."""
-        return self.refiner.build_bank(mesh, symmetry) if self._banks(mesh) else None
 
     def _tta_views(self, mesh, transforms):
         """Views [T, V, 3, S, S] of the shape under each TTA transform, selected from one grid of renders
