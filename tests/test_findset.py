@@ -65,3 +65,10 @@ def test_eval_bop_box_detect_reports_box_recall(findset, tmp_path):
     s = json.loads(res.stdout)
     assert s["box_source"].startswith("detect") and 0.0 <= s["box_recall_iou50"] <= 100.0
     assert 0.0 <= s["median_box_iou"] <= 1.0 and "box_recall_iou50" in s["per_object"]["1"]
+
+
+def test_the_split_is_recorded_and_a_bad_one_is_one_line(findset, tmp_path):
+    assert json.loads((findset / "findset.json").read_text())["split"] == "test"  # held-out looks by default
+    res = pfs("data", "build-findset", findset / "missing.json", "--ids", findset / "x", "--out", tmp_path / "o",
+              "--split", "val", ok=False)
+    assert res.returncode == 1 and "--split 'val'" in res.stderr and "Traceback" not in res.stderr

@@ -169,6 +169,8 @@ def data_build_findset_cmd(
     out: Annotated[Path, typer.Option("--out", "-o", help="The set's folder (a BOP dataset).")],
     photos_per_mesh: Annotated[int, typer.Option("--photos-per-mesh", help="Photos with each mesh as the target.")] = 2,
     seed: Annotated[int, typer.Option(help="Seed of the placements, viewpoints, clutter and backgrounds.")] = 28,
+    split: Annotated[str, typer.Option(help="Backgrounds and textures: test (held out: validation and test sets) "
+                                       "or train (a set to train on).")] = "test",
 ):
     """Render the "find the object" set: held-out meshes 40-200 px in 640x480 photos, with clutter (BOP format;
     score it with `pfs eval bop OUT --box detect`)."""
@@ -179,6 +181,10 @@ def data_build_findset_cmd(
         from ..errors import PfsError
 
         raise PfsError(f"--photos-per-mesh {photos_per_mesh}: must be at least 1")
+    if split not in ("train", "test"):
+        from ..errors import PfsError
+
+        raise PfsError(f"--split {split!r}: expected train or test")
     check_output_dir(out, "--out")
-    info = build_findset([str(m) for m in manifests], ids, out, photos_per_mesh=photos_per_mesh, seed=seed)
+    info = build_findset([str(m) for m in manifests], ids, out, photos_per_mesh=photos_per_mesh, seed=seed, split=split)
     stderr_console().print(f"find set: {info['photos']} photos of {info['meshes']} meshes in {out}")

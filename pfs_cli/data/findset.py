@@ -6,6 +6,8 @@ longer side (and at least 16 px on its shorter side), at a random place and view
 out of training; no natural-photo collection ships offline), with 1-3
 **clutter** meshes (other meshes of the same list, so also never trained on) at other places, composed by
 depth. Meshes get a random appearance (:func:`pfs_cli.data.cache_render.appearance_variant`, test textures).
+With ``split="train"`` (``--split train``) the backgrounds and textures are the training split's instead: a set of
+training meshes to train or tune a finder on, which never shares the held-out sets' looks.
 
 The set is written as a BOP dataset (:mod:`pfs_cli.evaluate.bop_format`), so that ``pfs eval bop SET`` scores it
 with ground-truth or detected boxes (``--box detect``); only the targets are annotated. Each mesh is stored as
@@ -51,8 +53,13 @@ def _render_at(renderer, mesh, rng, intr, side_px: float):
 
 
 def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_mesh: int = 2, seed: int = 28,
-                  clutter: tuple[int, int] = (1, 3), min_visib: float = 0.7, progress=None) -> dict:
-    """Render the set of the meshes listed in ``ids_path`` (a fixed id list) to ``out_dir``; returns its info."""
+                  clutter: tuple[int, int] = (1, 3), min_visib: float = 0.7, split: str = "test", progress=None) -> dict:
+    """Render the set of the meshes listed in ``ids_path`` (a fixed id list) to ``out_dir``; returns its info.
+
+    ``split`` picks the backgrounds and textures: "test" (held out, the default: a validation or test set) or
+    "train" (a set to train a scorer on, whose looks the test sets never share)."""
+    if split not in ("train", "test"):
+        raise ValueError(f"split {split!r}: expected 'train' or 'test'")
     from PIL import Image
 
     from ..camera import Intrinsics, mask_to_bbox
@@ -97,7 +104,7 @@ def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_me
         for k, m in enumerate(meshes):
             for _ in range(photos_per_mesh):
                 for _attempt in range(20):
-                    target, _ = appearance_variant(m, rng, "test")
+                    target, _ = appearance_variant(m, rng, split)
                     side = rng.uniform(BOX_PX[0] / 0.75, BOX_PX[1] / 0.95)
                     res, R, t = _render_at(r, target, rng, intr, side)
                     box = mask_to_bbox(res.mask)
@@ -107,10 +114,10 @@ def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_me
                     others = [j for j in range(len(meshes)) if j != k]
                     for j in rng.choice(others, size=min(len(others), int(rng.integers(clutter[0], clutter[1] + 1))),
                                         replace=False):
-                        cm, _ = appearance_variant(meshes[int(j)], rng, "test")
+                        cm, _ = appearance_variant(meshes[int(j)], rng, split)
                         cres, _, _ = _render_at(r, cm, rng, intr, rng.uniform(60, 260))
                         layers.append((cres, False))
-                    img, visible = _compose(background(rng, IMAGE_H, IMAGE_W, "test"), layers)
+                    img, visible = _compose(background(rng, IMAGE_H, IMAGE_W, split), layers)
                     n_all, n_vis = int(res.mask.sum()), int(visible.sum())
                     if n_all and n_vis / n_all >= min_visib:
                         break
@@ -131,7 +138,7 @@ def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_me
     info = {"format": "pfs-findset/1", "ids": str(ids_path), "seed": seed, "photos_per_mesh": photos_per_mesh,
             "photos": im_id, "meshes": len(meshes), "image_size": [IMAGE_W, IMAGE_H], "fov_y_deg": FOV_Y_DEG,
             "target_box_px": list(BOX_PX), "min_thickness_px": MIN_THICK_PX, "clutter": list(clutter), "min_visib": min_visib,
-            "backgrounds": "the held-out (test) background split of pfs_cli.data.backgrounds"}
+            "split": split, "backgrounds": f"the {split} background split of pfs_cli.data.backgrounds"}
     for rel, obj in (("models/models_info.json", models_info), ("meshes.json", names),
                      ("test/000001/scene_gt.json", scene_gt), ("test/000001/scene_gt_info.json", scene_info),
                      ("test/000001/scene_camera.json", scene_cam), ("findset.json", info)):
