@@ -68,7 +68,20 @@ def test_eval_bop_box_detect_reports_box_recall(findset, tmp_path):
 
 
 def test_the_split_is_recorded_and_a_bad_one_is_one_line(findset, tmp_path):
+    """--split train draws the training split's backgrounds and textures (other photos, the same meshes and
+    layout rules); the default is the held-out looks."""
+    from PIL import Image
+
+    from pfs_cli.data.findset import build_findset
+
     assert json.loads((findset / "findset.json").read_text())["split"] == "test"  # held-out looks by default
+    d = findset.parent
+    info = build_findset([str(d / "m.json")], d / "ids", tmp_path / "train", photos_per_mesh=1, split="train")
+    assert info["split"] == "train" and info["photos"] == 2
+    rgb = lambda root: np.asarray(Image.open(root / "test" / "000001" / "rgb" / "000000.jpg"), dtype=np.float32)  # noqa: E731
+    assert np.abs(rgb(tmp_path / "train") - rgb(findset)).mean() > 5.0
+    with pytest.raises(ValueError, match="split"):
+        build_findset([str(d / "m.json")], d / "ids", tmp_path / "bad", split="val")
     res = pfs("data", "build-findset", findset / "missing.json", "--ids", findset / "x", "--out", tmp_path / "o",
               "--split", "val", ok=False)
     assert res.returncode == 1 and "--split 'val'" in res.stderr and "Traceback" not in res.stderr
