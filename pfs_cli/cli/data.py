@@ -174,17 +174,17 @@ def data_build_findset_cmd(
 ):
     """Render the "find the object" set: held-out meshes 40-200 px in 640x480 photos, with clutter (BOP format;
     score it with `pfs eval bop OUT --box detect`)."""
-    from ..data.findset import build_findset
+    from ..data.findset import SPLITS, build_findset
     from ..io import check_output_dir
 
     if photos_per_mesh < 1:
         from ..errors import PfsError
 
         raise PfsError(f"--photos-per-mesh {photos_per_mesh}: must be at least 1")
-    if split not in ("train", "test"):
+    if split not in SPLITS:
         from ..errors import PfsError
 
-        raise PfsError(f"--split {split!r}: expected train or test")
+        raise PfsError(f"--split {split!r}: expected one of {', '.join(SPLITS)}")
     check_output_dir(out, "--out")
     info = build_findset([str(m) for m in manifests], ids, out, photos_per_mesh=photos_per_mesh, seed=seed, split=split)
     stderr_console().print(f"find set: {info['photos']} photos of {info['meshes']} meshes in {out}")

@@ -28,6 +28,7 @@ IMAGE_W, IMAGE_H, FOV_Y_DEG = 640, 480, 45.0
 MODEL_MM = 100.0  # norm units -> model units (mm)
 BOX_PX = (40.0, 200.0)  # the target's box, longer side
 MIN_THICK_PX = 16  # and its shorter side at least this (an edge-on flat part, a few px thick, is not findable)
+SPLITS = ("train", "test")  # the looks a set draws: the training split's, or the held-out ones
 
 
 def _place(rng, intr, side_px: float):
@@ -58,8 +59,8 @@ def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_me
 
     ``split`` picks the backgrounds and textures: "test" (held out, the default: a validation or test set) or
     "train" (a set to train a scorer on, whose looks the test sets never share)."""
-    if split not in ("train", "test"):
-        raise ValueError(f"split {split!r}: expected 'train' or 'test'")
+    if split not in SPLITS:
+        raise ValueError(f"split {split!r}: expected one of {', '.join(SPLITS)}")
     from PIL import Image
 
     from ..camera import Intrinsics, mask_to_bbox
