@@ -65,6 +65,17 @@ def test_turning_the_query_by_minus_its_inplane_angle_gives_the_inplane_0_render
     assert float(back @ t) > 0.6 and float(back @ t) > float(wrong @ t) + 0.3
 
 
+def test_the_turn_by_0_is_the_crop_itself_and_other_turns_resample_it():
+    import torch
+
+    crop = torch.rand(3, 32, 32, generator=torch.Generator().manual_seed(0))
+    out = rotate_crops(crop, [-15.0, 0.0, 90.0])
+    assert torch.equal(out[1], crop)  # exact: the refinement takes the unturned query's features from this row
+    assert torch.allclose(out[2], torch.rot90(crop, 1, (1, 2)), atol=1e-4) or \
+        torch.allclose(out[2], torch.rot90(crop, -1, (1, 2)), atol=1e-4)  # a quarter turn moves pixels exactly
+    assert float((out[0] - crop).abs().mean()) > 0.05
+
+
 def test_search_on_made_up_features_finds_the_cell_its_runner_up_and_the_margin():
     az, el = bank_grid(30.0, (-30.0, 0.0, 30.0, 60.0))
     rng = np.random.default_rng(0)

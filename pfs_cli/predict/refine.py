@@ -310,10 +310,14 @@ class Refiner:
             peak = int(np.argmax(belief_terms(probs[2], "inplane", ring)))
             half = cfg.search_inplane_turns // 2
             inplane = ring[[(peak + d) % n_in for d in range(-half, cfg.search_inplane_turns - half)]]
-        q_turned = self.features(rotate_crops(query, -inplane)).numpy()
+        # the unturned query rides in the same comparator pass (the window's turn by 0 when it has one)
+        zero = np.flatnonzero(np.abs(inplane) < 1e-9)
+        turns = inplane if len(zero) else np.append(inplane, 0.0)
+        f_turned = self.features(rotate_crops(query, -turns))
+        q = f_turned[int(zero[0]) if len(zero) else len(inplane)]
+        q_turned = f_turned[: len(inplane)].numpy()
         sr = search_bank(bank, q_turned, inplane, probs, cfg.search_belief_weight, cfg.polish_candidates,
                          cfg.candidate_min_sep_deg, step)
-        q = self.features(query[None].float())[0]
         renders = 0
         w = cfg.polish_prior_weight if dec.bin_probs else 0.0
 

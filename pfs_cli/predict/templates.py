@@ -141,7 +141,9 @@ def rotate_crops(crop, angles_deg):
     theta = torch.stack([torch.stack([c, -s, torch.zeros_like(a)], 1), torch.stack([s, c, torch.zeros_like(a)], 1)], 1)
     x = crop[None].float().expand(len(a), -1, -1, -1)
     grid = F.affine_grid(theta, list(x.shape), align_corners=False)
-    return F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    out = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    out[a == 0] = crop.float()  # the turn by 0 is the crop itself, not a resampling of it within rounding
+    return out
 
 
 def belief_terms(bin_probs_row, name: str, values_deg) -> np.ndarray:
