@@ -123,6 +123,9 @@ class ShapeEmbedding:
     warned: set = field(default_factory=set, repr=False, compare=False)
     # the refinement's template bank, when made (pfs_cli.predict.templates); saved in the file beside the feature
     templates: TemplateBank | None = field(default=None, repr=False, compare=False)
+    # banks at the other camera distances of the refinement's config (RefineConfig.bank_distances_radii), by
+    # distance, made when a photo first needs one; not saved
+    banks_by_distance: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def weights_sha256(self) -> str:

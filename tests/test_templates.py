@@ -146,3 +146,51 @@ def test_the_bank_is_saved_in_the_embedding_and_used_without_rendering_again(tmp
     np.savez(tmp_path / "no_meta.npz", **arrays)
     with pytest.raises(EmbeddingError, match="template bank lacks"):
         load_embedding(tmp_path / "no_meta.npz")
+
+
+def test_the_bank_distance_is_the_one_nearest_the_photos_in_log_distance():
+    from pfs_cli.predict.refine import RefineConfig
+
+    cfg = RefineConfig()
+    assert cfg.bank_distance(None) == cfg.distance_radii == 3.5  # no intrinsics: the embedding's own bank
+    assert [cfg.bank_distance(d) for d in (1.6, 4.0, 6.0, 9.0, 12.0, 40.0)] == [3.5, 3.5, 7.0, 7.0, 14.0, 14.0]
+    assert RefineConfig(bank_distances_radii=()).bank_distance(30.0) == 3.5
+    with pytest.raises(ValueError, match="bank_distances_radii"):
+        RefineConfig(bank_distances_radii=(0.5,))
+
+
+def test_a_photo_with_intrinsics_is_searched_in_the_bank_at_its_distance(tmp_path, shipped, horse, one_torch_thread):
+    """The sample photo's horse box (203 px at fx 579: 5.7 radii) takes the 7-radii bank, a quarter of that box
+    (23 radii) the 14-radii one; both are made once, kept in memory beside the embedding's own 3.5-radii bank,
+    which alone is saved; without intrinsics the photo is searched in the 3.5 one."""
+    import json
+
+    from PIL import Image
+
+    from pfs_cli.camera import Intrinsics
+
+    gt = json.loads((SAMPLES / "photos" / "horse_00.json").read_text())
+    img = Image.open(SAMPLES / "photos" / "horse_00.jpg").convert("RGB")
+    intr = Intrinsics(**gt["intrinsics"])
+    x, y, w, h = gt["bbox"]
+    emb = shipped.embed_mesh(horse, templates=True)
+    own = emb.templates
+    near, = shipped.predict([img], [gt["bbox"]], emb, intrinsics=[intr])
+    far, = shipped.predict([img], [(x + w / 2 - w / 8, y + h / 2 - h / 8, w / 4, h / 4)], emb, intrinsics=[intr])
+    plain, = shipped.predict([img], [gt["bbox"]], emb)
+    assert near.refinement["search"]["distance_radii"] == 7.0
+    assert far.refinement["search"]["distance_radii"] == 14.0
+    assert plain.refinement["search"]["distance_radii"] == 3.5
+    assert emb.templates is own and own.meta["distance_radii"] == 3.5
+    assert sorted(emb.banks_by_distance) == [7.0, 14.0]
+    assert all(b.meta["distance_radii"] == d for d, b in emb.banks_by_distance.items())
+    assert not np.array_equal(emb.banks_by_distance[14.0].features, own.features)  # other renders
+    # kept: a second photo at 7 radii renders no bank
+    kept = emb.banks_by_distance[7.0]
+    shipped.predict([img], [gt["bbox"]], emb, intrinsics=[intr])
+    assert emb.banks_by_distance[7.0] is kept
+    back = load_embedding(save_embedding(emb, tmp_path / "horse.npz"))
+    assert back.templates.meta["distance_radii"] == 3.5 and back.banks_by_distance == {}
+    # the photo's answer with its own bank is right (the ground truth of the sample)
+    e = geodesic_error_deg(viewpoint_to_rotation(near.viewpoint), viewpoint_to_rotation(Viewpoint.from_dict(gt["viewpoint"])))
+    assert e < 20.0, e

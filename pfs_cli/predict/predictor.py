@@ -226,16 +226,26 @@ class Predictor:
             feature = feature if "tta" in meta else feature[0]
         return ShapeEmbedding(feature, meta, mesh=mesh)  # the bank: templates_for, once the symmetry is set
 
-    def templates_for(self, emb: ShapeEmbedding, mesh, even_unrefined: bool = False):
+    def templates_for(self, emb: ShapeEmbedding, mesh, even_unrefined: bool = False, distance: float | None = None):
         """The embedding's template bank when this predictor refines with one: the one it holds if it fits
         this refinement (:func:`pfs_cli.predict.templates.bank_fits`), else made now from ``mesh`` and kept on
         it. None when refinement is off or climbs instead (refine setting ``search: climb``), unless
-        ``even_unrefined`` (the finder's bank, :mod:`pfs_cli.predict.localise`); always None without a mesh."""
+        ``even_unrefined`` (the finder's bank, :mod:`pfs_cli.predict.localise`); always None without a mesh.
+
+        ``distance``: the photo's camera distance (radii, from intrinsics and its box), or None (unknown); the
+        bank is the one at :meth:`RefineConfig.bank_distance` of it: the embedding's own (saved with it) at the
+        default distance, one kept in memory (``banks_by_distance``) at another."""
         if mesh is None or not (even_unrefined or self._banks(mesh)):
             return None
         from .templates import bank_fits
 
         sym = emb.meta.get("symmetry")
+        at = self.refiner.cfg.bank_distance(distance)
+        if at != float(self.refiner.cfg.distance_radii):
+            bank = emb.banks_by_distance.get(at)
+            if bank is None or not bank_fits(bank, self.refiner, sym, at):
+                bank = emb.banks_by_distance[at] = self.refiner.build_bank(mesh, sym, at)
+            return bank
         if emb.templates is None or not bank_fits(emb.templates, self.refiner, sym):
             emb.templates = self.refiner.build_bank(mesh, sym)  # one render per symmetry class
         return emb.templates
@@ -464,7 +474,7 @@ class Predictor:
         the symmetry ``quotient`` when given) and the polish, or the climbs (``search: climb``)."""
         t0 = time.perf_counter()
         distance = distance_from_box(bbox, intr, self.refiner.cfg.distance_radii)
-        bank = self.templates_for(emb, mesh)
+        bank = self.templates_for(emb, mesh, distance=distance if intr is not None else None)
         if bank is not None:
             bank.quotient = quotient
             r = self.refiner.refine_with_bank(mesh, crop, bank, dec, j, distance)

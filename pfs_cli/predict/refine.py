@@ -31,6 +31,8 @@ benchmarks/trials.md (sessions 8-19) and benchmarks/accuracy.md.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,8 +74,15 @@ class RefineConfig:
     # comparator's score alone.
     polish_prior_weight: float = 0.1
     # Camera distance in bounding-sphere radii when it cannot be told from intrinsics and the box
-    # (the middle of the training caches' 2.2-5); the template bank is rendered at it.
+    # (the middle of the training caches' 2.2-5); the embedding's template bank is rendered at it.
     distance_radii: float = 3.5
+    # The camera distances (radii) of the template banks: a photo whose distance is told by intrinsics and its
+    # box is searched in the bank nearest it (in log distance; :meth:`RefineConfig.bank_distance`), made when
+    # first needed, so that the templates' perspective is the photo's. distance_radii is always one of them.
+    # On the validation find set (objects at 6-29 radii) {3.5, 7, 14} against 3.5 alone: Acc_pi/6 77.3 -> 81.5,
+    # median 11.6 -> 9.9 deg, ADD 48.6 -> 56.0; a finer grid (3.5-28, 2^0.5 apart) 80.6 / 9.7 / 58.3, with 28
+    # 81.5 / 9.9 / 54.2 (benchmarks/trials.md, session 25).
+    bank_distances_radii: tuple[float, ...] = (7.0, 14.0)
     # The template bank (pfs_cli.predict.templates), made once per shape: the azimuth ring's step and the
     # elevations of its rings; the query is turned through in-plane angles ``search_inplane_step_deg`` apart.
     bank_azimuth_step_deg: float = 15.0
@@ -102,6 +111,8 @@ class RefineConfig:
             raise ValueError(f"steps_deg must be positive, got {self.steps_deg}")
         if self.moves_per_step < 1 or self.render_px < 32 or not self.distance_radii > 1.0:
             raise ValueError("moves_per_step >= 1, render_px >= 32 and distance_radii > 1 are needed")
+        if any(not d > 1.0 for d in self.bank_distances_radii):
+            raise ValueError(f"bank_distances_radii must be > 1, got {self.bank_distances_radii}")
         if self.comparator_use not in ("search", "polish"):
             raise ValueError(f"comparator_use must be 'search' or 'polish', got {self.comparator_use!r}")
         if self.alternative_starts < 0 or self.prior_weight < 0 or self.polish_prior_weight < 0:
@@ -114,6 +125,14 @@ class RefineConfig:
             raise ValueError(f"bank_elevations_deg must be in [-90, 90], got {self.bank_elevations_deg}")
         if self.polish_candidates < 1 or self.search_belief_weight < 0 or self.search_inplane_turns < 0:
             raise ValueError("polish_candidates >= 1, search_belief_weight >= 0 and search_inplane_turns >= 0 are needed")
+
+    def bank_distance(self, distance: float | None) -> float:
+        """The camera distance (radii) of the bank to search a photo at ``distance`` in: the nearest of
+        ``distance_radii`` and ``bank_distances_radii`` in log distance (``distance_radii`` when None)."""
+        if distance is None:
+            return float(self.distance_radii)
+        grid = sorted({float(self.distance_radii), *(float(d) for d in self.bank_distances_radii)})
+        return min(grid, key=lambda g: abs(math.log(float(distance) / g)))
 
     @classmethod
     def from_dict(cls, d: dict | None, source: str = "refine settings") -> "RefineConfig":
@@ -278,15 +297,16 @@ class Refiner:
         return self.refine(mesh, query, dec.viewpoint(j), distance, alternatives=dec.alternatives(j),
                            log_prior=lambda v: dec.log_prior(j, v), log_belief=lambda v: dec.log_belief(j, v))
 
-    def build_bank(self, mesh, symmetry: dict | None = None):
+    def build_bank(self, mesh, symmetry: dict | None = None, distance: float | None = None):
         """The template bank of ``mesh`` at this config's grid (:func:`pfs_cli.predict.templates.build_bank`),
-        one render per class of the shape's ``symmetry`` (an embedding's meta ``"symmetry"``, or None)."""
+        one render per class of the shape's ``symmetry`` (an embedding's meta ``"symmetry"``, or None), rendered
+        at ``distance`` radii (None: the config's ``distance_radii``)."""
         from .symmetric import Quotient
         from .templates import build_bank
 
         quotient = Quotient.of(symmetry, mesh.R_orig2canon) if symmetry else None
         return build_bank(self, mesh, self.cfg.bank_azimuth_step_deg, self.cfg.bank_elevations_deg,
-                          quotient=quotient, symmetry=symmetry)
+                          quotient=quotient, symmetry=symmetry, distance=distance)
 
     def refine_with_bank(self, mesh, query, bank, dec, j: int, distance: float | None = None) -> RefineResult:
         """Refine sample ``j`` of a decoded batch by the global search over ``bank`` (its template bank): the

@@ -66,9 +66,9 @@ def template_classes(azimuths_deg, elevations_deg, quotient, tol_deg: float) -> 
 
 
 def build_bank(refiner, mesh, azimuth_step_deg: float, elevations_deg, batch: int = 16, quotient=None,
-               symmetry: dict | None = None) -> TemplateBank:
+               symmetry: dict | None = None, distance: float | None = None) -> TemplateBank:
     """Render and encode the templates of ``mesh`` (a loaded Mesh) with a :class:`Refiner`'s renderer and
-    scorer, at its default camera distance. With the shape's symmetry ``quotient``
+    scorer, at ``distance`` radii (None: its default camera distance). With the shape's symmetry ``quotient``
     (:class:`pfs_cli.predict.symmetric.Quotient`, from ``symmetry``: the embedding's meta, BOP lists), only
     one template per class is rendered (:func:`template_classes`).
 
@@ -86,7 +86,7 @@ def build_bank(refiner, mesh, azimuth_step_deg: float, elevations_deg, batch: in
         if (classes == np.arange(len(classes))).all():  # no two templates alike: a plain bank
             classes = None
     todo = list(range(len(vps))) if classes is None else [int(i) for i in np.unique(classes)]
-    distance = float(refiner.cfg.distance_radii)
+    distance = float(refiner.cfg.distance_radii if distance is None else distance)
     with ThreadPoolExecutor(max_workers=1) as encoder:
         jobs = [encoder.submit(refiner.features,
                                refiner.render_crops(mesh, [viewpoint_to_rotation(vps[i]) for i in todo[s : s + batch]],
@@ -110,16 +110,17 @@ def _symmetry_lists(symmetry) -> dict | None:
     return {k: symmetry.get(k) or [] for k in ("symmetries_continuous", "symmetries_discrete")}
 
 
-def bank_fits(bank: TemplateBank, refiner, symmetry: dict | None = None) -> bool:
+def bank_fits(bank: TemplateBank, refiner, symmetry: dict | None = None, distance: float | None = None) -> bool:
     """Whether a bank (an embedding file's) was made as ``refiner`` would make it: its scorer, the comparator's
-    sha256, the camera distance, the render size and the grid of the refiner's config; a bank rendered per
-    symmetry class also needs the embedding's ``symmetry`` (its meta) to be the one of its classes (a bank
-    of every template fits any symmetry)."""
+    sha256, the camera distance (``distance``, None: the config's default), the render size and the grid of the
+    refiner's config; a bank rendered per symmetry class also needs the embedding's ``symmetry`` (its meta) to
+    be the one of its classes (a bank of every template fits any symmetry)."""
     cfg = refiner.cfg
     az, el = bank_grid(cfg.bank_azimuth_step_deg, cfg.bank_elevations_deg)
     m = bank.meta
+    want = float(cfg.distance_radii if distance is None else distance)
     return (m.get("scorer") == refiner.scorer_name and m.get("comparator_sha256") == refiner.comparator_sha256
-            and float(m.get("distance_radii", -1)) == float(cfg.distance_radii)
+            and float(m.get("distance_radii", -1)) == want
             and int(m.get("render_px", -1)) == int(cfg.render_px)
             and bank.azimuths_deg.shape == az.shape and np.allclose(bank.azimuths_deg, az, atol=1e-6)
             and bank.elevations_deg.shape == el.shape and np.allclose(bank.elevations_deg, el, atol=1e-6)
@@ -175,9 +176,11 @@ class SearchResult:
     margin: float | None  # best total - runner-up total (score + weight x log belief)
     templates: int
     inplane_steps: int
+    distance_radii: float | None = None  # the camera distance the bank's templates were rendered at
 
     def as_dict(self) -> dict:
         return {"templates": self.templates, "inplane_steps": self.inplane_steps,
+                "distance_radii": None if self.distance_radii is None else round(float(self.distance_radii), 3),
                 "best": {"viewpoint": self.best_cell.as_dict(), "score": round(self.best_score, 4)},
                 "runner_up": None if self.runner_up is None else
                 {"viewpoint": self.runner_up.as_dict(), "score": round(float(self.runner_up_score), 4)},
@@ -224,7 +227,8 @@ def search_bank(bank: TemplateBank, query_features: np.ndarray, inplane_deg: np.
                                                float(bank.elevations_deg[second[1]]), float(inplane_deg[second[0]]))
     return SearchResult(cands[:n_candidates], cell, float(scores[k, e, a]), ru,
                         None if second is None else float(scores[second]),
-                        None if second is None else float(total[k, e, a] - total[second]), bank.n_templates, K)
+                        None if second is None else float(total[k, e, a] - total[second]), bank.n_templates, K,
+                        bank.meta.get("distance_radii"))
 
 
 def _subgrid(total: np.ndarray, bank: TemplateBank, inplane_deg, in_step: float, k: int, e: int, a: int) -> Viewpoint:
