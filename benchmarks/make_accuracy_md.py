@@ -125,7 +125,8 @@ def _reuse_refined(src: Path, earlier: Path) -> list[str]:
         return []
     want = _weights_pair(json.loads(lmo.read_text()))
     taken = []
-    for name in ["synthetic-mv.json", "synthetic-mv-far.json"] + [f"horse_{i:02d}.json" for i in range(4)]:
+    for name in ["synthetic-mv.json", "synthetic-mv-far.json", "synthetic-mv-symmetry.json",
+                 "synthetic-mv-far-symmetry.json"] + [f"horse_{i:02d}.json" for i in range(4)]:
         e = earlier / name
         if (src / name).exists() or not e.exists():
             continue
