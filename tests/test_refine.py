@@ -247,12 +247,23 @@ def test_predict_reports_the_refinement_and_no_refine_turns_it_off(tmp_path, hor
     K = gt["intrinsics"]
     args = ["predict", str(PHOTOS / "horse_00.jpg"), str(horse_path), "--bbox", ",".join(map(str, gt["bbox"])),
             "--intrinsics", f"{K['fx']},{K['fy']},{K['cx']},{K['cy']}", "--json", "--no-overlay", "--tta-passes", "2"]
+    from pfs_cli.predict.refine import Refiner
+
+    built, build = [], Refiner.build_bank
+
+    def counted(self, mesh, symmetry=None, distance=None):
+        built.append(distance)
+        return build(self, mesh, symmetry, distance)
+
+    monkeypatch.setattr(Refiner, "build_bank", counted)
     runner = CliRunner()
     res = runner.invoke(app, args)
     assert res.exit_code == 0, res.output
     rec = json.loads(res.stdout)
     jsonschema.validate(rec, SCHEMA)
     ref = rec["refinement"]
+    # the box and the intrinsics put the camera 5.7 radii away: one bank, rendered at 7 (not 3.5 and then 7)
+    assert ref["search"]["distance_radii"] == 7.0 and built == [7.0]
     # the template search (the default): its answer and the network's are each rendered once
     assert ref["renders"] == 2 and ref["start"] == "search candidate 1"
     assert ref["scorer"] == "comparator (template search)"  # the shipped weights' comparator

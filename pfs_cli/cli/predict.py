@@ -79,6 +79,7 @@ def predict_cmd(
     from ..errors import PfsError
     from ..images import MAX_IMAGE_PIXELS
     from ..predict import PoseEstimator, prepare_image, read_boxes_file
+    from ..predict.refine import distance_from_box
 
     t_start = time.perf_counter()
     files, skipped = list_images(images)
@@ -100,6 +101,7 @@ def predict_cmd(
     if out is not None and not single and out.exists() and not overwrite:
         previous, broken_tail = read_jsonl(out)
     box_for = lambda f: (None, "")  # noqa: E731
+    fixed = None
     if bbox is not None:
         bp = Path(bbox)
         if bp.suffix.lower() in (".json", ".csv", ".txt"):
@@ -117,7 +119,10 @@ def predict_cmd(
     warn_if_untrained(estimator.predictor)
     opened = estimator.open_shape(shape, up=up, embedding=emb)
     check_resumable(out, previous, opened.mesh_sha256, estimator.weights_id)
-    estimator.embed(opened)
+    # one box and intrinsics for every photo: the embedding's bank is rendered at their camera distance
+    hint = None if fixed is None or intr_for is None or detect else \
+        distance_from_box(fixed, intr_for(1, 1), estimator.predictor.refine_config.distance_radii)
+    estimator.embed(opened, hint)
     if overlay_dir is not None and estimator.mesh_of(opened) is None:
         raise PfsError(f"{shape}: the embedding's mesh {opened.embedding.meta['mesh']['path']} is gone or changed; "
                        "pass the mesh itself to draw overlays")

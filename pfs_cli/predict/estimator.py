@@ -147,15 +147,15 @@ class PoseEstimator:
         mesh = load_mesh(path, up=up)
         return Shape(str(path), mesh.sha256, up, mesh=mesh)
 
-    def embed(self, shape: Shape) -> Shape:
+    def embed(self, shape: Shape, distance: float | None = None) -> Shape:
         """Make the shape's embedding (renders its views and its template bank once, with the symmetry of this
-        estimator's ``symmetry`` mode) if it has none yet; set a loaded embedding's symmetry by the mode
-        (:func:`pfs_cli.predict.symmetric.apply_to_embedding`)."""
+        estimator's ``symmetry`` mode; the bank for photos at ``distance`` radii when known) if it has none yet;
+        set a loaded embedding's symmetry by the mode (:func:`pfs_cli.predict.symmetric.apply_to_embedding`)."""
         from .symmetric import apply_to_embedding
 
         if shape.embedding is None:
             t0 = time.perf_counter()
-            shape.embedding = self.predictor.embed_mesh(shape.mesh, self.symmetry, templates=True)
+            shape.embedding = self.predictor.embed_mesh(shape.mesh, self.symmetry, templates=True, distance=distance)
             shape.embed_ms = (time.perf_counter() - t0) * 1000
             return shape
         emb = shape.embedding
@@ -198,7 +198,7 @@ class PoseEstimator:
 
         if top_k < 1:
             raise PfsError(f"--top-k {top_k}: must be at least 1")
-        self.embed(shape)
+        self.embed(shape, self._bank_distance_hint(inputs))
         from .localise import add_to_record, localise_inputs
 
         localise_inputs(self, inputs, shape, self.detect)
@@ -225,6 +225,19 @@ class PoseEstimator:
                     problem = f"overlay: {e}"
             out.append((rec, problem))
         return out
+
+    def _bank_distance_hint(self, inputs: list[ImageInput]) -> float | None:
+        """The camera distance (radii) of the first photo with a box and intrinsics, for the bank a new embedding
+        renders first; None when a photo will be searched for its object (the finder uses the default bank) or
+        none has intrinsics."""
+        from .refine import distance_from_box
+
+        if self.detect == "on" or (self.detect != "off" and any(x.bbox_source == "full-image" for x in inputs)):
+            return None
+        for x in inputs:
+            if x.intrinsics is not None and x.bbox_source != "full-image":
+                return distance_from_box(x.bbox_xywh, x.intrinsics, self.predictor.refine_config.distance_radii)
+        return None
 
     def estimate(self, image, shape, bbox=None, intrinsics=None, top_k: int = 3,
                  overlay: str | os.PathLike | None = None) -> dict:

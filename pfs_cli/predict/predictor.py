@@ -139,7 +139,7 @@ class Predictor:
         return self._refiner
 
     # -- shape ------------------------------------------------------------------------------
-    def embed_mesh(self, mesh, symmetry="none", templates: bool = False) -> ShapeEmbedding:
+    def embed_mesh(self, mesh, symmetry="none", templates: bool = False, distance: float | None = None) -> ShapeEmbedding:
         """Render the views (or sample points) of a loaded Mesh and encode them once.
 
         ``symmetry``: a :func:`pfs_cli.predict.symmetric.parse_mode` mode (``"none"``, ``"auto"``: detected from
@@ -147,7 +147,9 @@ class Predictor:
         template bank (:meth:`templates_for`: one render per symmetry class), rendered in this thread while
         the views are encoded in a worker thread (the GL context stays in this one; torch releases the GIL):
         on 2 AVX2 cores the horse's cold embedding in predict 3.87 -> 3.51 s, ``embed-shape`` 6.40 -> 5.67 s
-        (benchmarks/speed.md, session 23). The features are the same to the bit."""
+        (benchmarks/speed.md, session 23). The features are the same to the bit. ``distance``: the camera
+        distance (radii) of the photos to come, when known: the bank is the one for it
+        (:meth:`RefineConfig.bank_distance`; None: the default distance's, the one an embedding file keeps)."""
         from concurrent.futures import ThreadPoolExecutor
 
         from .symmetric import resolve
@@ -156,11 +158,15 @@ class Predictor:
         with ThreadPoolExecutor(max_workers=1) as worker:
             job = worker.submit(self._embed, x, mesh)
             found = resolve(symmetry, mesh)  # numpy, while the views encode
-            bank = self.refiner.build_bank(mesh, found) if templates and self._banks(mesh) else None
+            at = self.refiner.cfg.bank_distance(distance) if templates and self._banks(mesh) else None
+            bank = None if at is None else self.refiner.build_bank(mesh, found, at)
             emb = job.result()
         if found is not None:
             emb.meta["symmetry"] = found
-        emb.templates = bank
+        if at is not None and at != float(self.refiner.cfg.distance_radii):
+            emb.banks_by_distance[at] = bank
+        else:
+            emb.templates = bank
         return emb
 
     def _shape_inputs(self, mesh):
