@@ -32,7 +32,6 @@ benchmarks/trials.md (sessions 8-19) and benchmarks/accuracy.md.
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 
 import numpy as np
