@@ -359,8 +359,20 @@ def main(out_dir: str, earlier: str | None = None) -> None:
     print("wrote benchmarks/accuracy.md")
 
 
+def main_clean(out_dir: str, earlier: str | None = None) -> None:
+    """:func:`main`, then OUT_DIR as it was: the files copied into it from the earlier run are removed again, so
+    that a second run names them as taken from the earlier run too (they would pass for this run's otherwise)."""
+    before = {p.name for p in Path(out_dir).iterdir()}
+    try:
+        main(out_dir, earlier)
+    finally:
+        for p in Path(out_dir).iterdir():
+            if p.name not in before and p.is_file():
+                p.unlink()
+
+
 if __name__ == "__main__":
     args = sys.argv[1:]
     if len(args) not in (1, 3) or (len(args) == 3 and args[1] != "--earlier"):
         sys.exit("usage: python benchmarks/make_accuracy_md.py OUT_DIR [--earlier DIR]")
-    main(args[0], args[2] if len(args) == 3 else None)
+    main_clean(args[0], args[2] if len(args) == 3 else None)
