@@ -47,7 +47,8 @@ def predict_cmd(
     no_overlay: Annotated[bool, typer.Option("--no-overlay", help="One image: do not write the overlay.")] = False,
     out: Annotated[Optional[Path], typer.Option("--out", "-o", help="Write the result: JSON for one image, JSON Lines for a folder.")] = None,
     intrinsics: Annotated[Optional[str], typer.Option(help="Camera fx,fy,cx,cy in pixels (or a JSON file): then R_obj2cam is "
-                                                      "egocentric and t_obj2cam is estimated.")] = None,
+                                                      "egocentric, t_obj2cam is estimated and the template search uses "
+                                                      "views rendered at the photo's camera distance.")] = None,
     up: UpOpt = "y",
     batch_size: Annotated[int, typer.Option(help="Images per forward pass.")] = 32,
     bf16: Bf16Opt = False,
@@ -79,7 +80,6 @@ def predict_cmd(
     from ..errors import PfsError
     from ..images import MAX_IMAGE_PIXELS
     from ..predict import PoseEstimator, prepare_image, read_boxes_file
-    from ..predict.refine import distance_from_box
 
     t_start = time.perf_counter()
     files, skipped = list_images(images)
@@ -119,10 +119,10 @@ def predict_cmd(
     warn_if_untrained(estimator.predictor)
     opened = estimator.open_shape(shape, up=up, embedding=emb)
     check_resumable(out, previous, opened.mesh_sha256, estimator.weights_id)
-    # one box and intrinsics for every photo: the embedding's bank is rendered at their camera distance
-    hint = None if fixed is None or intr_for is None or detect else \
-        distance_from_box(fixed, intr_for(1, 1), estimator.predictor.refine_config.distance_radii)
-    estimator.embed(opened, hint)
+    # one box and intrinsics for every photo (the focal lengths do not depend on the image size): the embedding's
+    # bank is rendered at their camera distance
+    same = [] if fixed is None or intr_for is None else [(fixed, intr_for(1, 1), "given")]
+    estimator.embed(opened, estimator.bank_distance_hint(same))
     if overlay_dir is not None and estimator.mesh_of(opened) is None:
         raise PfsError(f"{shape}: the embedding's mesh {opened.embedding.meta['mesh']['path']} is gone or changed; "
                        "pass the mesh itself to draw overlays")

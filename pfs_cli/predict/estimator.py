@@ -198,7 +198,7 @@ class PoseEstimator:
 
         if top_k < 1:
             raise PfsError(f"--top-k {top_k}: must be at least 1")
-        self.embed(shape, self._bank_distance_hint(inputs))
+        self.embed(shape, self.bank_distance_hint([(x.bbox_xywh, x.intrinsics, x.bbox_source) for x in inputs]))
         from .localise import add_to_record, localise_inputs
 
         localise_inputs(self, inputs, shape, self.detect)
@@ -226,17 +226,18 @@ class PoseEstimator:
             out.append((rec, problem))
         return out
 
-    def _bank_distance_hint(self, inputs: list[ImageInput]) -> float | None:
-        """The camera distance (radii) of the first photo with a box and intrinsics, for the bank a new embedding
-        renders first; None when a photo will be searched for its object (the finder uses the default bank) or
-        none has intrinsics."""
+    def bank_distance_hint(self, photos) -> float | None:
+        """The camera distance (radii) of the first of ``photos`` (``(bbox_xywh, intrinsics or None, bbox_source)``
+        each) with a box and intrinsics: the bank a new embedding renders first; None when a photo will be searched
+        for its object (the finder uses the default bank) or none has intrinsics."""
         from .refine import distance_from_box
 
-        if self.detect == "on" or (self.detect != "off" and any(x.bbox_source == "full-image" for x in inputs)):
+        photos = list(photos)
+        if self.detect == "on" or (self.detect != "off" and any(src == "full-image" for _, _, src in photos)):
             return None
-        for x in inputs:
-            if x.intrinsics is not None and x.bbox_source != "full-image":
-                return distance_from_box(x.bbox_xywh, x.intrinsics, self.predictor.refine_config.distance_radii)
+        for box, intr, src in photos:
+            if intr is not None and src != "full-image":
+                return distance_from_box(box, intr, self.predictor.refine_config.distance_radii)
         return None
 
     def estimate(self, image, shape, bbox=None, intrinsics=None, top_k: int = 3,

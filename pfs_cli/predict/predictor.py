@@ -163,10 +163,8 @@ class Predictor:
             emb = job.result()
         if found is not None:
             emb.meta["symmetry"] = found
-        if at is not None and at != float(self.refiner.cfg.distance_radii):
-            emb.banks_by_distance[at] = bank
-        else:
-            emb.templates = bank
+        if at is not None:
+            self._hold_bank(emb, at, bank)
         return emb
 
     def _shape_inputs(self, mesh):
@@ -247,14 +245,22 @@ class Predictor:
 
         sym = emb.meta.get("symmetry")
         at = self.refiner.cfg.bank_distance(distance)
-        if at != float(self.refiner.cfg.distance_radii):
-            bank = emb.banks_by_distance.get(at)
-            if bank is None or not bank_fits(bank, self.refiner, sym, at):
-                bank = emb.banks_by_distance[at] = self.refiner.build_bank(mesh, sym, at)
-            return bank
-        if emb.templates is None or not bank_fits(emb.templates, self.refiner, sym):
-            emb.templates = self.refiner.build_bank(mesh, sym)  # one render per symmetry class
-        return emb.templates
+        bank = self._held_bank(emb, at)
+        if bank is None or not bank_fits(bank, self.refiner, sym, at):
+            bank = self._hold_bank(emb, at, self.refiner.build_bank(mesh, sym, at))  # one render per symmetry class
+        return bank
+
+    def _held_bank(self, emb: ShapeEmbedding, at: float):
+        """The bank ``emb`` holds at ``at`` radii: its own (saved) one at the default distance, else one in memory."""
+        return emb.templates if at == float(self.refiner.cfg.distance_radii) else emb.banks_by_distance.get(at)
+
+    def _hold_bank(self, emb: ShapeEmbedding, at: float, bank):
+        """Keep ``bank`` (rendered at ``at`` radii) on ``emb`` where :meth:`_held_bank` finds it; returns it."""
+        if at == float(self.refiner.cfg.distance_radii):
+            emb.templates = bank
+        else:
+            emb.banks_by_distance[at] = bank
+        return bank
 
     def _banks(self, mesh) -> bool:
         """Whether this predictor refines ``mesh`` by a template bank (refinement on, ``search: bank``, a mesh)."""
@@ -480,7 +486,7 @@ class Predictor:
         the symmetry ``quotient`` when given) and the polish, or the climbs (``search: climb``)."""
         t0 = time.perf_counter()
         distance = distance_from_box(bbox, intr, self.refiner.cfg.distance_radii)
-        bank = self.templates_for(emb, mesh, distance=distance if intr is not None else None)
+        bank = self.templates_for(emb, mesh, distance=distance)  # (without intrinsics: the default distance's)
         if bank is not None:
             bank.quotient = quotient
             r = self.refiner.refine_with_bank(mesh, crop, bank, dec, j, distance)
