@@ -113,6 +113,28 @@ def test_the_search_finds_the_pose_far_from_the_network_answer_with_few_renders(
     assert r.search["templates"] == horse_bank.n_templates and r.search["margin"] > 0
 
 
+def test_the_search_reaches_a_photo_turned_far_past_the_network_in_plane_belief(shipped, horse, horse_bank, monkeypatch,
+                                                                                 one_torch_thread):
+    """The network, trained on small in-plane angles, believes in-plane 0; the camera was turned 75 deg (LM-O has
+    a quarter of its instances beyond 40 deg). The default window (13 turns, +-90 deg) reaches it; the earlier
+    one (7 turns, +-45) cannot."""
+    import dataclasses
+
+    from pfs_cli.pose import angle_to_bin
+
+    truth = Viewpoint(70.0, -10.0, 75.0)
+    query = _textured_query(horse, shipped, truth)
+    dec = _uniform_decoded(Viewpoint(70.0, -10.0, 0.0))
+    pi = np.full(24, 1e-3)
+    pi[[int(angle_to_bin("inplane", -7.5)[0]), int(angle_to_bin("inplane", 7.5)[0])]] = 1.0
+    dec = dataclasses.replace(dec, bin_probs=(dec.bin_probs[0], dec.bin_probs[1], (pi / pi.sum())[None]))
+    err = lambda r: geodesic_error_deg(viewpoint_to_rotation(r.viewpoint), viewpoint_to_rotation(truth))  # noqa: E731
+    r = shipped.refiner.refine_with_bank(horse, query, horse_bank, dec, 0, 4.0)
+    assert shipped.refiner.cfg.search_inplane_turns == 13 and err(r) < 12.0, err(r)
+    monkeypatch.setattr(shipped.refiner, "cfg", dataclasses.replace(shipped.refiner.cfg, search_inplane_turns=7))
+    assert err(shipped.refiner.refine_with_bank(horse, query, horse_bank, dec, 0, 4.0)) > 20.0
+
+
 def test_the_bank_is_saved_in_the_embedding_and_used_without_rendering_again(tmp_path, shipped, horse, horse_bank,
                                                                            monkeypatch, one_torch_thread):
     emb = shipped.embed_mesh(horse)

@@ -171,10 +171,13 @@ def data_build_findset_cmd(
     seed: Annotated[int, typer.Option(help="Seed of the placements, viewpoints, clutter and backgrounds.")] = 28,
     split: Annotated[str, typer.Option(help="Backgrounds and textures: test (held out: validation and test sets) "
                                        "or train (a set to train on).")] = "test",
+    poses: Annotated[str, typer.Option(help="The targets' viewpoints: level (elevation -25..60 deg, in-plane within "
+                                       "+-20) or handheld (looking down, 5..80 deg, half the photos turned up to "
+                                       "+-90 deg in-plane, as LM-O's).")] = "level",
 ):
     """Render the "find the object" set: held-out meshes 40-200 px in 640x480 photos, with clutter (BOP format;
     score it with `pfs eval bop OUT --box detect`)."""
-    from ..data.findset import SPLITS, build_findset
+    from ..data.findset import POSES, SPLITS, build_findset
     from ..io import check_output_dir
 
     if photos_per_mesh < 1:
@@ -185,6 +188,11 @@ def data_build_findset_cmd(
         from ..errors import PfsError
 
         raise PfsError(f"--split {split!r}: expected one of {', '.join(SPLITS)}")
+    if poses not in POSES:
+        from ..errors import PfsError
+
+        raise PfsError(f"--poses {poses!r}: expected one of {', '.join(POSES)}")
     check_output_dir(out, "--out")
-    info = build_findset([str(m) for m in manifests], ids, out, photos_per_mesh=photos_per_mesh, seed=seed, split=split)
+    info = build_findset([str(m) for m in manifests], ids, out, photos_per_mesh=photos_per_mesh, seed=seed, split=split,
+                         poses=poses)
     stderr_console().print(f"find set: {info['photos']} photos of {info['meshes']} meshes in {out}")

@@ -29,6 +29,11 @@ MODEL_MM = 100.0  # norm units -> model units (mm)
 BOX_PX = (40.0, 200.0)  # the target's box, longer side
 MIN_THICK_PX = 16  # and its shorter side at least this (an edge-on flat part, a few px thick, is not findable)
 SPLITS = ("train", "test")  # the looks a set draws: the training split's, or the held-out ones
+# The target's viewpoints: "level" (elevation -25..60 deg, in-plane N(0, 8) within +-20: the default), or
+# "handheld" (a camera looking down on a table, tilted as a hand holds it: elevation 5..80 deg, in-plane N(0, 10)
+# for half the photos and uniform in +-90 for the rest; LM-O's are 11 / 36 / 74 deg elevation at the 10th / 50th /
+# 90th percentile, and |in-plane| 15 / 41 / 68 deg at the 50th / 75th / 90th).
+POSES = ("level", "handheld")
 
 
 def _place(rng, intr, side_px: float):
@@ -40,13 +45,24 @@ def _place(rng, intr, side_px: float):
     return (u, v), depth
 
 
-def _render_at(renderer, mesh, rng, intr, side_px: float):
+def _viewpoint(rng, poses: str):
+    """A random target viewpoint of the ``poses`` kind (:data:`POSES`)."""
+    from ..pose import Viewpoint
+
+    if poses == "handheld":
+        a, e = float(rng.uniform(0, 360)), float(rng.uniform(5, 80))
+        i = float(np.clip(rng.normal(0, 10), -30, 30)) if rng.random() < 0.5 else float(rng.uniform(-90, 90))
+        return Viewpoint(a, e, i)
+    return Viewpoint(float(rng.uniform(0, 360)), float(rng.uniform(-25, 60)), float(np.clip(rng.normal(0, 8), -20, 20)))
+
+
+def _render_at(renderer, mesh, rng, intr, side_px: float, poses: str = "level"):
     """The mesh at a random place, depth and viewpoint: (RenderResult, R_norm2cam, t_norm2cam)."""
     from ..camera import allocentric_to_egocentric, ray_direction, translation_on_ray
-    from ..pose import Viewpoint, viewpoint_to_rotation
+    from ..pose import viewpoint_to_rotation
 
     (u, v), depth = _place(rng, intr, side_px)
-    vp = Viewpoint(float(rng.uniform(0, 360)), float(rng.uniform(-25, 60)), float(np.clip(rng.normal(0, 8), -20, 20)))
+    vp = _viewpoint(rng, poses)
     ray = ray_direction((u, v), intr.K)
     R = allocentric_to_egocentric(viewpoint_to_rotation(vp), ray)
     t = translation_on_ray(ray, depth)
@@ -54,13 +70,16 @@ def _render_at(renderer, mesh, rng, intr, side_px: float):
 
 
 def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_mesh: int = 2, seed: int = 28,
-                  clutter: tuple[int, int] = (1, 3), min_visib: float = 0.7, split: str = "test", progress=None) -> dict:
+                  clutter: tuple[int, int] = (1, 3), min_visib: float = 0.7, split: str = "test", poses: str = "level", progress=None) -> dict:
     """Render the set of the meshes listed in ``ids_path`` (a fixed id list) to ``out_dir``; returns its info.
 
     ``split`` picks the backgrounds and textures: "test" (held out, the default: a validation or test set) or
-    "train" (a set to train a scorer on, whose looks the test sets never share)."""
+    "train" (a set to train a scorer on, whose looks the test sets never share). ``poses``: the targets'
+    viewpoints (:data:`POSES`; the clutter's are always "level")."""
     if split not in SPLITS:
         raise ValueError(f"split {split!r}: expected one of {', '.join(SPLITS)}")
+    if poses not in POSES:
+        raise ValueError(f"poses {poses!r}: expected one of {', '.join(POSES)}")
     from PIL import Image
 
     from ..camera import Intrinsics, mask_to_bbox
@@ -107,7 +126,7 @@ def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_me
                 for _attempt in range(20):
                     target, _ = appearance_variant(m, rng, split)
                     side = rng.uniform(BOX_PX[0] / 0.75, BOX_PX[1] / 0.95)
-                    res, R, t = _render_at(r, target, rng, intr, side)
+                    res, R, t = _render_at(r, target, rng, intr, side, poses)
                     box = mask_to_bbox(res.mask)
                     if box is None or not BOX_PX[0] <= max(box[2], box[3]) <= BOX_PX[1] or min(box[2], box[3]) < MIN_THICK_PX:
                         continue
@@ -139,7 +158,7 @@ def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_me
     info = {"format": "pfs-findset/1", "ids": str(ids_path), "seed": seed, "photos_per_mesh": photos_per_mesh,
             "photos": im_id, "meshes": len(meshes), "image_size": [IMAGE_W, IMAGE_H], "fov_y_deg": FOV_Y_DEG,
             "target_box_px": list(BOX_PX), "min_thickness_px": MIN_THICK_PX, "clutter": list(clutter), "min_visib": min_visib,
-            "split": split, "backgrounds": f"the {split} background split of pfs_cli.data.backgrounds"}
+            "split": split, "poses": poses, "backgrounds": f"the {split} background split of pfs_cli.data.backgrounds"}
     for rel, obj in (("models/models_info.json", models_info), ("meshes.json", names),
                      ("test/000001/scene_gt.json", scene_gt), ("test/000001/scene_gt_info.json", scene_info),
                      ("test/000001/scene_camera.json", scene_cam), ("findset.json", info)):

@@ -88,8 +88,12 @@ class RefineConfig:
     bank_elevations_deg: tuple[float, ...] = (-30.0, -15.0, 0.0, 15.0, 30.0, 45.0, 60.0, 75.0)
     search_inplane_step_deg: float = 15.0
     # how many of those turns the search scores: the window of the ring around the peak of the network's
-    # in-plane belief (7: +-45 deg; on valset-w 7 of 24 gave the same answers as all 24, session 19); 0 = all
-    search_inplane_turns: int = 7
+    # in-plane belief (13: +-90 deg); 0 = all. The network was trained on small in-plane angles and its belief
+    # peaks near 0 even for a photo turned 60-90 deg (a quarter of LM-O's instances are beyond 40 deg); on the
+    # validation find set with handheld poses (findset-val-hh) 7 turns (+-45) gave 72.7% Acc_pi/6 (31.7% beyond
+    # 60 deg), 13 turns 78.2% (58.5%), all 24 the same as 13; on the level sets 7, 13 and 24 give the same answers
+    # (benchmarks/trials.md, sessions 19 and 26).
+    search_inplane_turns: int = 13
     # The global search ranks cells by template score + search_belief_weight x the network's smooth log
     # belief, keeps ``polish_candidates`` cells at least ``candidate_min_sep_deg`` apart and polishes each
     # (0.02: the middle of the plateau 0.015-0.025 on valset-w, session 19, benchmarks/trials.md).
