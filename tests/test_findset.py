@@ -85,3 +85,30 @@ def test_the_split_is_recorded_and_a_bad_one_is_one_line(findset, tmp_path):
     res = pfs("data", "build-findset", findset / "missing.json", "--ids", findset / "x", "--out", tmp_path / "o",
               "--split", "val", ok=False)
     assert res.returncode == 1 and "--split 'val'" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_handheld_poses_look_down_and_turn_in_plane_and_a_bad_kind_is_one_line(findset, tmp_path):
+    """--poses handheld: targets seen from above (elevation 5-80 deg) with half of them turned far in-plane, as
+    LM-O's photos; the recorded ground truth is what was rendered; the default stays level."""
+    from pfs_cli.data.findset import build_findset
+    from pfs_cli.evaluate.bop_format import load_bop_dataset
+    from pfs_cli.pose import rotation_to_viewpoint
+
+    assert json.loads((findset / "findset.json").read_text())["poses"] == "level"
+    d = findset.parent
+    info = build_findset([str(d / "m.json")], d / "ids", tmp_path / "hh", photos_per_mesh=3, seed=3, poses="handheld")
+    assert info["poses"] == "handheld" and info["photos"] == 6
+    ds = load_bop_dataset(tmp_path / "hh", split="test", min_visib=0.0, box="gt_visib")
+    vps = [rotation_to_viewpoint(i.R_orig2cam) for i in ds.instances]  # models are stored in the norm frame
+    elev = np.array([v.elevation_deg for v in vps])
+    assert (elev > -5.0).all() and (elev < 90.0).all()  # 5-80 deg at the object, seen along its ray
+    rng = np.random.default_rng(0)
+    from pfs_cli.data.findset import target_viewpoint
+
+    draws = [target_viewpoint(rng, "handheld") for _ in range(400)]
+    turned = np.mean([abs(v.inplane_deg) > 30 for v in draws])
+    assert 0.25 < turned < 0.5 and all(5 <= v.elevation_deg <= 80 for v in draws)
+    assert all(abs(target_viewpoint(rng, "level").inplane_deg) <= 20 for _ in range(100))
+    res = pfs("data", "build-findset", findset / "missing.json", "--ids", findset / "x", "--out", tmp_path / "o",
+              "--poses", "tilted", ok=False)
+    assert res.returncode == 1 and "--poses 'tilted'" in res.stderr and "Traceback" not in res.stderr

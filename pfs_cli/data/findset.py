@@ -45,7 +45,7 @@ def _place(rng, intr, side_px: float):
     return (u, v), depth
 
 
-def _viewpoint(rng, poses: str):
+def target_viewpoint(rng, poses: str):
     """A random target viewpoint of the ``poses`` kind (:data:`POSES`)."""
     from ..pose import Viewpoint
 
@@ -62,7 +62,7 @@ def _render_at(renderer, mesh, rng, intr, side_px: float, poses: str = "level"):
     from ..pose import viewpoint_to_rotation
 
     (u, v), depth = _place(rng, intr, side_px)
-    vp = _viewpoint(rng, poses)
+    vp = target_viewpoint(rng, poses)
     ray = ray_direction((u, v), intr.K)
     R = allocentric_to_egocentric(viewpoint_to_rotation(vp), ray)
     t = translation_on_ray(ray, depth)
