@@ -89,7 +89,7 @@ def test_the_split_is_recorded_and_a_bad_one_is_one_line(findset, tmp_path):
 
 def test_handheld_poses_look_down_and_turn_in_plane_and_a_bad_kind_is_one_line(findset, tmp_path):
     """--poses handheld: targets seen from above (elevation 5-80 deg) with half of them turned far in-plane, as
-    LM-O's photos; the recorded ground truth is what was rendered; the default stays level."""
+    LM-O's photos (their recorded poses seen from above); the default stays level."""
     from pfs_cli.data.findset import build_findset
     from pfs_cli.evaluate.bop_format import load_bop_dataset
     from pfs_cli.pose import rotation_to_viewpoint

@@ -70,7 +70,8 @@ def _render_at(renderer, mesh, rng, intr, side_px: float, poses: str = "level"):
 
 
 def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_mesh: int = 2, seed: int = 28,
-                  clutter: tuple[int, int] = (1, 3), min_visib: float = 0.7, split: str = "test", poses: str = "level", progress=None) -> dict:
+                  clutter: tuple[int, int] = (1, 3), min_visib: float = 0.7, split: str = "test", poses: str = "level",
+                  progress=None) -> dict:
     """Render the set of the meshes listed in ``ids_path`` (a fixed id list) to ``out_dir``; returns its info.
 
     ``split`` picks the backgrounds and textures: "test" (held out, the default: a validation or test set) or
