@@ -267,7 +267,7 @@ def test_predict_reports_the_refinement_and_no_refine_turns_it_off(tmp_path, hor
     # the template search (the default): its answer and the network's are each rendered once
     assert ref["renders"] == 2 and ref["start"] == "search candidate 1"
     assert ref["scorer"] == "comparator (template search)"  # the shipped weights' comparator
-    assert ref["search"]["templates"] == 192 and ref["search"]["inplane_steps"] == 7 and ref["search"]["margin"] >= 0
+    assert ref["search"]["templates"] == 192 and ref["search"]["inplane_steps"] == 13 and ref["search"]["margin"] >= 0
     # the reported pose is the refined one, within 30 deg of the ground truth (egocentric, file frame)
     err = geodesic_error_deg(np.asarray(rec["R_obj2cam"]), np.asarray(gt["R_obj2cam"]))
     assert err < 30.0, err
