@@ -455,3 +455,40 @@ def test_untransform_outputs_recovers_the_original_viewpoint(shift_deg, flip):
             assert err < 0.05, (pred, gt)
     with pytest.raises(ValueError, match="multiple"):
         untransform_outputs(peaked(angles), 10.0, False)
+
+
+def test_inplane_passes_roll_back_and_switch_only_when_the_head_is_surer_by_the_margin():
+    """A pass of the crop turned by +60 deg sees in-plane i + 60 (pfs_cli.predict.templates.rotate_crops):
+    unturn_inplane brings its answer back to i; switch_to_surer takes it only where its decoded bins' log
+    probability beats the plain pass's by more than the margin."""
+    from pfs_cli.model.decode import decoded_log_prob, switch_to_surer, targets_from_angles, unturn_inplane
+
+    angles = np.array([[30.0, 10.0, 75.0], [200.0, 40.0, -80.0], [100.0, 0.0, 5.0]])
+
+    def peaked(a, height):  # one logit height per sample, for all three angles
+        t = targets_from_angles(a[:, 0], a[:, 1], a[:, 2])
+        out = {}
+        for name in ANGLE_NAMES:
+            logits = torch.zeros((len(a), N_BINS[name]))
+            logits[torch.arange(len(a)), t[f"{name}_bin"]] = torch.as_tensor(height, dtype=torch.float32)
+            out[f"{name}_logits"], out[f"{name}_offsets"] = logits, torch.zeros(len(a), N_BINS[name])
+        return out
+
+    wrong = angles.copy()
+    wrong[:, 2] = 0.0  # the plain pass believes the photo is upright
+    plain = peaked(wrong, [3.0, 3.0, 3.0])
+    turned = angles.copy()
+    turned[:, 2] += 60.0
+    back = unturn_inplane(peaked(turned, [8.0, 8.0, 3.1]), 60.0)  # far surer of samples 0 and 1, barely of 2
+    np.testing.assert_allclose(decode_viewpoints(back, top_k=1).angles_deg[:, 2], angles[:, 2], atol=7.5)
+    gain = (decoded_log_prob(back) - decoded_log_prob(plain)).numpy()
+    assert gain[0] > 1.0 and gain[1] > 1.0 and 0.0 < gain[2] < 1.0, gain
+    out, pick = switch_to_surer(plain, [back], margin=0.0)
+    assert pick.tolist() == [1, 1, 1]
+    out, pick = switch_to_surer(plain, [back], margin=1.0)
+    assert pick.tolist() == [1, 1, 0]
+    got = decode_viewpoints(out, top_k=1).angles_deg
+    np.testing.assert_allclose(got[:2, 2], angles[:2, 2], atol=7.5)
+    assert abs(got[2, 2]) <= 7.5 + 1e-6  # the plain answer kept (in-plane 0: the bin of centre 7.5)
+    with pytest.raises(ValueError, match="multiple"):
+        unturn_inplane(plain, 10.0)

@@ -265,3 +265,42 @@ def average_outputs(outputs: list[dict[str, Tensor]]) -> dict[str, Tensor]:
         avg[f"{angle}_logits"] = torch.log(p.clamp_min(1e-12))
         avg[f"{angle}_offsets"] = torch.atanh(t.clamp(-0.999999, 0.999999))
     return avg
+
+
+def unturn_inplane(outputs: dict[str, Tensor], turn_deg: float, config=None) -> dict[str, Tensor]:
+    """Head outputs for the crop turned by ``turn_deg`` (:func:`pfs_cli.predict.templates.rotate_crops`: the view
+    of a camera turned by in-plane ``-turn``, so the label becomes ``i + turn``) -> outputs for the crop as it is:
+    the in-plane bins rolled back by ``turn / bin size`` (a multiple of the bin size)."""
+    size = float(config.bin_size_deg) if config is not None else BIN_SIZE_DEG
+    k = turn_deg / size
+    if abs(k - round(k)) > 1e-6:
+        raise ValueError(f"turn {turn_deg} deg is not a multiple of the {size} deg bins")
+    out = {key: v for key, v in outputs.items() if key != "match_logits"}
+    for key in ("inplane_logits", "inplane_offsets"):
+        out[key] = outputs[key].roll(-int(round(k)), 1)
+    return out
+
+
+def decoded_log_prob(outputs: dict[str, Tensor]) -> Tensor:
+    """[B] the log probability of each sample's decoded bins (the most likely bin of each angle), summed over
+    the three angles: how sure the head is of its answer."""
+    return sum(torch.log_softmax(outputs[f"{a}_logits"].float(), 1).max(1).values for a in ANGLE_NAMES)
+
+
+def switch_to_surer(plain: dict[str, Tensor], turned: list[dict[str, Tensor]], margin: float) -> tuple[dict, Tensor]:
+    """Per sample, the plain outputs, or the surest of ``turned`` (already :func:`unturn_inplane`'d) when its
+    :func:`decoded_log_prob` beats the plain one's by more than ``margin``; returns (outputs, [B] the chosen
+    pass: 0 plain, k the k-th turned one)."""
+    if not turned:
+        return plain, torch.zeros(plain["azimuth_logits"].shape[0], dtype=torch.long)
+    conf = torch.stack([decoded_log_prob(o) for o in [plain] + turned])  # [1 + T, B]
+    best = 1 + conf[1:].argmax(0)
+    rows = torch.arange(conf.shape[1])
+    pick = torch.where(conf[best, rows] > conf[0] + margin, best, torch.zeros_like(best))
+    out = {}
+    for key in plain:
+        if key == "match_logits":
+            continue
+        st = torch.stack([o[key] for o in [plain] + turned])
+        out[key] = st[pick, rows]
+    return out, pick
