@@ -46,14 +46,3 @@ def predictor_tta(tta: bool, passes: int | None):
 
         raise PfsError(f"--tta-passes {passes}: must be one of {', '.join(map(str, TTA_PASS_COUNTS))}")
     return (passes or True) if tta else False
-
-
-# In-plane passes of the network alone (``--no-refine`` with test-time augmentation): the crop is also turned by
-# each of these angles (deg); a turned pass's answer replaces the plain one when the head is surer of it (its
-# decoded bins' log probability, summed over the angles) by more than INPLANE_SWITCH_MARGIN. The network was
-# trained on in-plane angles within +-45 deg, and photos from a hand-held camera are often turned further (LM-O:
-# a tenth beyond 68 deg). On the validation find sets (benchmarks/trials.md, session 26), without refinement:
-# the handheld one 49.1 -> 52.3% Acc_pi/6, the level one 71.8 -> 71.8% (2 of 216 switched); averaging the passes
-# instead: 33.3%; switching with no margin 48.1 / 64.4%. The refinement's search turns the crop itself (+-90 deg).
-INPLANE_TURNS_DEG = (60.0, -60.0)
-INPLANE_SWITCH_MARGIN = 1.0

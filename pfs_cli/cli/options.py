@@ -25,8 +25,7 @@ Bf16Opt = Annotated[bool, typer.Option("--bf16/--fp32", help="bfloat16 autocast 
 
 TtaOpt = Annotated[bool, typer.Option("--tta/--no-tta", help="Average passes over shape azimuth shifts and mirrors "
                                       "(more accurate: benchmarks/accuracy.md; with the default 4 passes twice the view "
-                                      "renders per mesh: benchmarks/speed.md); with --no-refine also the crop turned +-60 deg in-plane, a turned "
-                                      "answer kept where the network is much surer of it.")]
+                                      "renders per mesh: benchmarks/speed.md).")]
 
 
 TtaPassesOpt = Annotated[Optional[int], typer.Option(

@@ -457,13 +457,11 @@ class Predictor:
 
         from ..model import decode_viewpoints
 
-        meshes = {id(e): self.mesh_for(e) if self.refine else None for e in embeddings}
-        refining = any(m is not None for m in meshes.values())
         with torch.inference_mode(), self._autocast():
             out = self.model.forward_tta(x, feats, transforms)
-            if len(transforms) > 1 and not refining:  # the network alone, with its test-time passes: in-plane too
-                out = self._inplane_passes(x, feats, transforms, out)
+        meshes = {id(e): self.mesh_for(e) if self.refine else None for e in embeddings}
         quotients = {id(e): Quotient.of(e.meta.get("symmetry"), e.mesh_frame[0]) for e in embeddings}
+        refining = any(m is not None for m in meshes.values())
         # refinement starts from the network's alternatives too (the top-k does not depend on k); merged per class
         k = top_k * (4 if any(q is not None for q in quotients.values()) else 1)
         dec = decode_viewpoints(out, self.config, top_k=max(k, ALTERNATIVES_CONSIDERED) if refining else k)
@@ -482,23 +480,6 @@ class Predictor:
                 est.confidence_features)}
             results.append(est)
         return results
-
-    def _inplane_passes(self, x, feats, transforms, out):
-        """The head's outputs for crops ``x`` with the in-plane passes (:data:`pfs_cli.tta.INPLANE_TURNS_DEG`):
-        per crop, the plain pass's ``out`` or a turned pass's (rolled back), whichever the head is surer of by
-        :data:`pfs_cli.tta.INPLANE_SWITCH_MARGIN` (:func:`pfs_cli.model.decode.switch_to_surer`)."""
-        import torch
-
-        from ..model.decode import switch_to_surer, unturn_inplane
-        from ..tta import INPLANE_SWITCH_MARGIN, INPLANE_TURNS_DEG
-        from .templates import rotate_crops
-
-        turned = []
-        for a in INPLANE_TURNS_DEG:
-            xt = torch.cat([rotate_crops(c.float(), [a]) for c in x]).to(x.dtype)
-            o = self.model.forward_tta(xt.contiguous(memory_format=torch.channels_last), feats, transforms)
-            turned.append(unturn_inplane(o, a, self.config))
-        return switch_to_surer(out, turned, INPLANE_SWITCH_MARGIN)[0]
 
     def _refine(self, mesh, emb, crop, dec, j: int, bbox, intr, quotient=None) -> tuple[Viewpoint, dict]:
         """Refine sample ``j`` of ``dec``: the global search of the embedding's template bank (over the classes of
