@@ -91,8 +91,8 @@ class RefineConfig:
     # in-plane belief (13: +-90 deg); 0 = all. The network was trained on small in-plane angles and its belief
     # peaks near 0 even for a photo turned 60-90 deg (a quarter of LM-O's instances are beyond 40 deg); on the
     # validation find set with handheld poses (findset-val-hh) 7 turns (+-45) gave 72.7% Acc_pi/6 (31.7% beyond
-    # 60 deg), 13 turns 78.2% (58.5%), all 24 the same as 13; on the level sets 7, 13 and 24 give the same answers
-    # (benchmarks/trials.md, sessions 19 and 26).
+    # 60 deg), 13 turns 78.2% (58.5%), 11 the same Acc, all 24 the same as 13; on the level validation find set
+    # 7, 13 and 24 give the same answers (benchmarks/trials.md, sessions 19 and 26).
     search_inplane_turns: int = 13
     # The global search ranks cells by template score + search_belief_weight x the network's smooth log
     # belief, keeps ``polish_candidates`` cells at least ``candidate_min_sep_deg`` apart and polishes each
