@@ -309,6 +309,40 @@ def test_low_resolution_crops_lose_detail_but_keep_geometry(tiny_cache):
     np.testing.assert_array_equal(off[2]["image"], sharp[2]["image"])
 
 
+def test_wide_inplane_turns_replace_the_small_ones_at_their_rate(tiny_cache):
+    """inplane_wide_prob draws the query's extra turn from +-inplane_wide_deg instead of +-inplane_rot_deg
+    (hand-held photos); at 0 nothing is drawn for it, so older configurations keep their samples."""
+    from pfs_cli.data.dataset import AugmentConfig, SampleDataset, cache_items
+    from pfs_cli.model import ModelConfig
+
+    d, man = tiny_cache
+    mc = ModelConfig(resnet_width=8, image_size_px=64, view_size_px=32, **TINY_MODEL)
+    items = cache_items(d / "cache", [man])
+    plain = SampleDataset(items, mc, AugmentConfig(realism=2.0), seed=5, length=16)
+    off = SampleDataset(items, mc, AugmentConfig(realism=2.0, inplane_wide_prob=0.0, inplane_wide_deg=30.0), seed=5)
+    for k in (0, 3):
+        np.testing.assert_array_equal(off[k]["image"], plain[k]["image"])
+        np.testing.assert_array_equal(off[k]["angles_deg"], plain[k]["angles_deg"])
+
+    def turns(prob):
+        ds = SampleDataset(items, mc, AugmentConfig(realism=2.0, inplane_wide_prob=prob, inplane_wide_deg=90.0), seed=5)
+        return np.array([ds.draw_params(np.random.default_rng([5, k]))["rot_deg"] for k in range(400)])
+
+    small, half, wide = turns(0.0), turns(0.5), turns(1.0)
+    assert np.abs(small).max() <= 10.0 and np.abs(wide).max() <= 90.0
+    assert (np.abs(wide) > 45.0).mean() > 0.4  # uniform in +-90: half beyond 45
+    assert 0.3 < (np.abs(half) > 10.0).mean() < 0.6  # about half of the draws (8/9 of them beyond 10 deg)
+    for k in range(4):  # a turn of 70 deg moves the label's in-plane by 70 (by -70 when the image is mirrored)
+        p = plain.draw_params(np.random.default_rng([5, k]))
+        p.update(query=0, pool=0)
+        a = plain.compose(dict(p), np.random.default_rng(1))
+        b = plain.compose(dict(p, rot_deg=p["rot_deg"] + 70.0), np.random.default_rng(1))
+        di = (b["angles_deg"][2] - a["angles_deg"][2] - (-70.0 if p["flip"] else 70.0) + 180.0) % 360.0 - 180.0
+        assert abs(di) < 1e-3
+        np.testing.assert_array_equal(a["angles_deg"][:2], b["angles_deg"][:2])
+        assert not np.array_equal(a["image"], b["image"])
+
+
 def test_the_model_declares_the_crop_framing_it_was_trained_on():
     assert TrainConfig().model_config(64).crop_context == pytest.approx(1.125)  # mean of box_scale (0.95, 1.3)
     assert TrainConfig(augment={"box_scale": [1.0, 1.0]}).model_config(64).crop_context == 1.0

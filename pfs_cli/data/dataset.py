@@ -51,6 +51,10 @@ class AugmentConfig:
     flip_prob: float = 0.5
     # Extra in-plane rotation of the query, uniform in +- this (deg).
     inplane_rot_deg: float = 10.0
+    # With this probability the extra rotation is drawn uniform in +- inplane_wide_deg instead: hand-held
+    # photos are turned far more than the cached queries (LM-O: a third beyond 30 deg, a tenth beyond 68).
+    inplane_wide_prob: float = 0.0
+    inplane_wide_deg: float = 90.0
     # Box jitter: centre shift up to this share of the box side; side scaled in box_scale.
     box_shift: float = 0.1
     box_scale: tuple[float, float] = (0.95, 1.3)
@@ -262,7 +266,7 @@ class SampleDataset:
         max_k = int(round(a.azimuth_shift_deg / self.cc.view_az_step_deg))
         r = float(np.clip(a.realism, 0.0, 2.0))
         level = int(math.floor(r)) + int(rng.random() < r - math.floor(r))
-        return {
+        p = {
             "item": int(rng.integers(len(self.items))),
             "query": None,
             "shift_steps": int(rng.integers(-max_k, max_k + 1)) if max_k > 0 else 0,
@@ -270,6 +274,10 @@ class SampleDataset:
             "rot_deg": float(rng.uniform(-a.inplane_rot_deg, a.inplane_rot_deg)) if a.inplane_rot_deg > 0 else 0.0,
             "level": min(level, 2),
         }
+        # drawn last and only when on, so that the streams of configurations without it are unchanged
+        if a.inplane_wide_prob > 0 and rng.random() < a.inplane_wide_prob:
+            p["rot_deg"] = float(rng.uniform(-a.inplane_wide_deg, a.inplane_wide_deg))
+        return p
 
     def __getitem__(self, k: int) -> dict:
         rng = np.random.default_rng([self.seed, int(k)])
