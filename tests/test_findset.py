@@ -112,3 +112,45 @@ def test_handheld_poses_look_down_and_turn_in_plane_and_a_bad_kind_is_one_line(f
     res = pfs("data", "build-findset", findset / "missing.json", "--ids", findset / "x", "--out", tmp_path / "o",
               "--poses", "tilted", ok=False)
     assert res.returncode == 1 and "--poses 'tilted'" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_own_appearance_keeps_the_meshes_colours_in_the_photos_and_the_models(findset, tmp_path):
+    """--appearance own: only meshes with colours, every target in them, and the stored models carry them as
+    vertex colours (what a colour-using finder reads); a set of grey meshes is an error; a bad kind is one line."""
+    from PIL import Image
+
+    from pfs_cli.data.findset import build_findset
+    from pfs_cli.evaluate.bop_format import load_bop_dataset
+    from pfs_cli.mesh import load_mesh
+
+    d = tmp_path / "col"
+    d.mkdir()
+    tm = asymmetric_mesh()
+    tm.visual.vertex_colors = np.tile([30, 200, 60, 255], (len(tm.vertices), 1))  # a green part
+    tm.export(d / "green.ply")
+    import trimesh
+
+    sym = symmetric_mesh()
+    trimesh.Trimesh(sym.vertices, sym.faces, process=False).export(d / "grey.ply")  # geometry only
+    entries = [MeshEntry(f"test-{n}", "test", "made here", str(d / f"{n}.ply"), "z", "CC0", "shapes", "novel")
+               for n in ("green", "grey")]
+    write_manifest(Manifest("test", entries), d / "m.json")
+    (d / "ids").write_text("test-green\ntest-grey\n")
+    info = build_findset([str(d / "m.json")], d / "ids", d / "set", photos_per_mesh=2, seed=5, appearance="own")
+    assert info["appearance"] == "own" and info["meshes"] == 1 and info["photos"] == 2  # the grey mesh left out
+    ds = load_bop_dataset(d / "set", split="test", min_visib=0.0, box="gt_visib")
+    model = load_mesh(ds.objects[1].model_path, up="z")
+    assert model.has_color
+    assert np.abs(np.asarray(model.trimesh.visual.vertex_colors)[:, :3].astype(int) - [30, 200, 60]).max() <= 1
+    for inst in ds.instances:  # the target is green in the photo (under a camera's white balance)
+        x, y, w, h = (int(round(v)) for v in inst.bbox_xywh)
+        rgb = np.asarray(Image.open(inst.rgb_path).convert("RGB"), dtype=np.float32)[y : y + h, x : x + w]
+        greenish = (rgb[..., 1] > rgb[..., 0] + 30) & (rgb[..., 1] > rgb[..., 2] + 30)
+        assert greenish.mean() > 0.15
+    (d / "ids2").write_text("test-grey\n")
+    with pytest.raises(ValueError, match="has colours"):
+        build_findset([str(d / "m.json")], d / "ids2", d / "set2", appearance="own")
+    assert json.loads((findset / "findset.json").read_text())["appearance"] == "random"
+    res = pfs("data", "build-findset", d / "m.json", "--ids", d / "ids", "--out", tmp_path / "o", "--appearance", "pink",
+              ok=False)
+    assert res.returncode == 1 and "--appearance 'pink'" in res.stderr and "Traceback" not in res.stderr

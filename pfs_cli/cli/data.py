@@ -174,10 +174,13 @@ def data_build_findset_cmd(
     poses: Annotated[str, typer.Option(help="The targets' viewpoints: level (elevation -25..60 deg, in-plane within "
                                        "+-20) or handheld (looking down, 5..80 deg, half the photos turned up to "
                                        "+-90 deg in-plane, as LM-O's).")] = "level",
+    appearance: Annotated[str, typer.Option(help="The targets' looks: random (own colours, tints, noise or textures; "
+                                            "grey models) or own (the meshes' own colours, only meshes that have "
+                                            "some; models with vertex colours; a random white balance a photo).")] = "random",
 ):
     """Render the "find the object" set: held-out meshes 40-200 px in 640x480 photos, with clutter (BOP format;
     score it with `pfs eval bop OUT --box detect`)."""
-    from ..data.findset import POSES, SPLITS, build_findset
+    from ..data.findset import APPEARANCES, POSES, SPLITS, build_findset
     from ..io import check_output_dir
 
     if photos_per_mesh < 1:
@@ -192,7 +195,11 @@ def data_build_findset_cmd(
         from ..errors import PfsError
 
         raise PfsError(f"--poses {poses!r}: expected one of {', '.join(POSES)}")
+    if appearance not in APPEARANCES:
+        from ..errors import PfsError
+
+        raise PfsError(f"--appearance {appearance!r}: expected one of {', '.join(APPEARANCES)}")
     check_output_dir(out, "--out")
     info = build_findset([str(m) for m in manifests], ids, out, photos_per_mesh=photos_per_mesh, seed=seed, split=split,
-                         poses=poses)
+                         poses=poses, appearance=appearance)
     stderr_console().print(f"find set: {info['photos']} photos of {info['meshes']} meshes in {out}")

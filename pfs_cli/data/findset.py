@@ -5,14 +5,16 @@ longer side (and at least 16 px on its shorter side), at a random place and view
 (:func:`pfs_cli.data.backgrounds.background`, ``split='test'``: cells, plaid and crops of the bundled images kept
 out of training; no natural-photo collection ships offline), with 1-3
 **clutter** meshes (other meshes of the same list, so also never trained on) at other places, composed by
-depth. Meshes get a random appearance (:func:`pfs_cli.data.cache_render.appearance_variant`, test textures).
+depth. Meshes get a random appearance (:func:`pfs_cli.data.cache_render.appearance_variant`, test textures), or
+with ``appearance="own"`` the targets keep their file's own colours (:data:`APPEARANCES`).
 With ``split="train"`` (``--split train``) the backgrounds and textures are the training split's instead: a set of
 training meshes to train or tune a finder on, which never shares the held-out sets' looks.
 
 The set is written as a BOP dataset (:mod:`pfs_cli.evaluate.bop_format`), so that ``pfs eval bop SET`` scores it
 with ground-truth or detected boxes (``--box detect``); only the targets are annotated. Each mesh is stored as
 ``models/obj_NNNNNN.ply``: its ``norm`` frame (Z up, unit bounding sphere) scaled to 100 mm, so ground-truth
-poses are ``R_obj2cam = R_norm2cam`` and ``t_obj2cam = 100 t_norm2cam`` (mm). ``meshes.json`` maps obj ids to
+poses are ``R_obj2cam = R_norm2cam`` and ``t_obj2cam = 100 t_norm2cam`` (mm); with its colours as vertex colours
+in an "own" set. ``meshes.json`` maps obj ids to
 the corpus mesh ids. Reproducible for a seed and id list.
 """
 
@@ -34,6 +36,14 @@ SPLITS = ("train", "test")  # the looks a set draws: the training split's, or th
 # for half the photos and uniform in +-90 for the rest; LM-O's are 11 / 36 / 74 deg elevation at the 10th / 50th /
 # 90th percentile, and |in-plane| 15 / 41 / 68 deg at the 50th / 75th / 90th).
 POSES = ("level", "handheld")
+# The targets' looks: "random" (:func:`pfs_cli.data.cache_render.appearance_variant`: the file's own colours 40% of
+# the time where it has any, else a random tint, noise or texture; the stored models are geometry only) or "own"
+# (every target in the file's own texture / colours, only meshes that have some; the stored models carry them as
+# vertex colours, and each photo gets a random white balance and exposure, as a camera's): a set for a finder that
+# uses the mesh's colours.
+APPEARANCES = ("random", "own")
+WHITE_BALANCE = (0.85, 1.15)  # "own": per-channel gain of a photo
+EXPOSURE = (0.8, 1.2)  # "own": overall gain of a photo
 
 
 def _place(rng, intr, side_px: float):
@@ -71,16 +81,19 @@ def _render_at(renderer, mesh, rng, intr, side_px: float, poses: str = "level"):
 
 def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_mesh: int = 2, seed: int = 28,
                   clutter: tuple[int, int] = (1, 3), min_visib: float = 0.7, split: str = "test", poses: str = "level",
-                  progress=None) -> dict:
+                  appearance: str = "random", progress=None) -> dict:
     """Render the set of the meshes listed in ``ids_path`` (a fixed id list) to ``out_dir``; returns its info.
 
     ``split`` picks the backgrounds and textures: "test" (held out, the default: a validation or test set) or
     "train" (a set to train a scorer on, whose looks the test sets never share). ``poses``: the targets'
-    viewpoints (:data:`POSES`; the clutter's are always "level")."""
+    viewpoints (:data:`POSES`; the clutter's are always "level"). ``appearance``: the targets' looks
+    (:data:`APPEARANCES`; the clutter's are always random)."""
     if split not in SPLITS:
         raise ValueError(f"split {split!r}: expected one of {', '.join(SPLITS)}")
     if poses not in POSES:
         raise ValueError(f"poses {poses!r}: expected one of {', '.join(POSES)}")
+    if appearance not in APPEARANCES:
+        raise ValueError(f"appearance {appearance!r}: expected one of {', '.join(APPEARANCES)}")
     from PIL import Image
 
     from ..camera import Intrinsics, mask_to_bbox
@@ -101,13 +114,20 @@ def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_me
     rng = np.random.default_rng(seed)
     intr = Intrinsics.from_fov(IMAGE_W, IMAGE_H, FOV_Y_DEG)
     meshes = [load_mesh(e.path, up=e.up) for e in entries]
+    if appearance == "own":
+        kept = [(e, m) for e, m in zip(entries, meshes) if m.has_color]
+        if not kept:
+            raise ValueError(f"appearance 'own': none of the {len(entries)} meshes of {ids_path} has colours")
+        entries, meshes = [e for e, _ in kept], [m for _, m in kept]
     models_info, names = {}, {}
     for k, (e, m) in enumerate(zip(entries, meshes)):
         oid = k + 1
         path = out / "models" / f"obj_{oid:06d}.ply"
         import trimesh
 
-        tm = trimesh.Trimesh(np.asarray(m.vertices) * MODEL_MM, np.asarray(m.faces), process=False)
+        colours = own_vertex_colours(m) if appearance == "own" else None
+        tm = trimesh.Trimesh(np.asarray(m.vertices) * MODEL_MM, np.asarray(m.faces), vertex_colors=colours,
+                             process=False)
         data = tm.export(file_type="ply")
         tmp = path.with_suffix(".ply.tmp")
         tmp.write_bytes(data)
@@ -125,7 +145,7 @@ def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_me
         for k, m in enumerate(meshes):
             for _ in range(photos_per_mesh):
                 for _attempt in range(20):
-                    target, _ = appearance_variant(m, rng, split)
+                    target = m if appearance == "own" else appearance_variant(m, rng, split)[0]
                     side = rng.uniform(BOX_PX[0] / 0.75, BOX_PX[1] / 0.95)
                     res, R, t = _render_at(r, target, rng, intr, side, poses)
                     box = mask_to_bbox(res.mask)
@@ -139,6 +159,8 @@ def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_me
                         cres, _, _ = _render_at(r, cm, rng, intr, rng.uniform(60, 260))
                         layers.append((cres, False))
                     img, visible = _compose(background(rng, IMAGE_H, IMAGE_W, split), layers)
+                    if appearance == "own":
+                        img = camera_colour(img, rng)
                     n_all, n_vis = int(res.mask.sum()), int(visible.sum())
                     if n_all and n_vis / n_all >= min_visib:
                         break
@@ -159,12 +181,27 @@ def build_findset(manifests, ids_path, out_dir: str | os.PathLike, photos_per_me
     info = {"format": "pfs-findset/1", "ids": str(ids_path), "seed": seed, "photos_per_mesh": photos_per_mesh,
             "photos": im_id, "meshes": len(meshes), "image_size": [IMAGE_W, IMAGE_H], "fov_y_deg": FOV_Y_DEG,
             "target_box_px": list(BOX_PX), "min_thickness_px": MIN_THICK_PX, "clutter": list(clutter), "min_visib": min_visib,
-            "split": split, "poses": poses, "backgrounds": f"the {split} background split of pfs_cli.data.backgrounds"}
+            "split": split, "poses": poses, "appearance": appearance, "backgrounds": f"the {split} background split of pfs_cli.data.backgrounds"}
     for rel, obj in (("models/models_info.json", models_info), ("meshes.json", names),
                      ("test/000001/scene_gt.json", scene_gt), ("test/000001/scene_gt_info.json", scene_info),
                      ("test/000001/scene_camera.json", scene_cam), ("findset.json", info)):
         write_text_atomic(out / rel, json.dumps(obj, indent=1) + "\n")
     return info
+
+
+def own_vertex_colours(mesh) -> np.ndarray:
+    """The mesh's own colours as per-vertex RGBA uint8 [V, 4] (a texture sampled at the vertices' UVs, a material's
+    colour, or the file's vertex / face colours): how a BOP model stores them."""
+    vis = mesh.trimesh.visual
+    colour = vis.to_color() if getattr(vis, "kind", None) == "texture" else vis
+    colour.mesh = mesh.trimesh  # (to_color's result is not attached: it would not know the vertex count)
+    return np.asarray(colour.vertex_colors, dtype=np.uint8).reshape(len(mesh.vertices), 4)
+
+
+def camera_colour(img: np.ndarray, rng) -> np.ndarray:
+    """A photo [H, W, 3] uint8 under a random white balance (:data:`WHITE_BALANCE`) and exposure (:data:`EXPOSURE`)."""
+    gain = rng.uniform(*WHITE_BALANCE, size=3) * rng.uniform(*EXPOSURE)
+    return np.clip(img.astype(np.float32) * gain, 0, 255).astype(np.uint8)
 
 
 def _compose(background: np.ndarray, layers) -> tuple[np.ndarray, np.ndarray]:
