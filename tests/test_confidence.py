@@ -156,3 +156,50 @@ def test_fp16_copy_keeps_the_calibration(tmp_path, weights):
     res = CliRunner().invoke(app, ["fp16", str(p), "--out", str(out)])
     assert res.exit_code == 0, res.output
     assert load_weights(out).calibration.as_dict()["models"] == load_weights(p).calibration.as_dict()["models"]
+
+
+def test_an_answer_in_a_found_box_weighs_the_localisation_in():
+    """The detected model: the refined answer's own confidence (a logit) and the localiser's score and margin
+    (capped; None = no other place); a network-only answer, a missing model or a missing overall are unchanged."""
+    import math
+    from types import SimpleNamespace
+
+    from pfs_cli.predict.confidence import DETECTED_FEATURES, LOC_MARGIN_CAP, detected_features
+    from pfs_cli.predict.localise import localise_confidence
+
+    f = detected_features(0.8, 0.55, None)
+    assert f["answer_logit"] == pytest.approx(math.log(4.0)) and f["loc_score"] == 0.55 and f["loc_margin"] == LOC_MARGIN_CAP
+    assert detected_features(0.8, 0.55, 0.5)["loc_margin"] == LOC_MARGIN_CAP and detected_features(1.0, 0.5, 0.01)["loc_margin"] == 0.01
+    assert math.isfinite(detected_features(1.0, 0.5, 0.01)["answer_logit"])  # (clipped, not infinite)
+    det = LogisticModel(DETECTED_FEATURES, np.zeros(3), np.ones(3), np.array([1.0, 0.0, 10.0]), -1.0)
+    cal = Calibration(None, None, {}, det)
+    refined = {"margin": 0.1}  # (refined features: the record of a refined answer)
+    p = cal.localised(0.8, refined, 0.55, 0.02)
+    assert p == pytest.approx(1 / (1 + math.exp(-(math.log(4.0) + 10 * 0.02 - 1.0))), abs=1e-4)
+    assert cal.localised(0.8, refined, 0.55, 0.15) > p  # a clearer winner, more trust
+    assert cal.localised(0.8, {"log_bin_prob": -2.0}, 0.55, 0.02) == 0.8  # the network alone: unchanged
+    assert cal.localised(None, refined, 0.55, 0.02) is None
+    assert Calibration(None, None, {}).localised(0.8, refined, 0.55, 0.02) == 0.8  # no detected model
+    est = SimpleNamespace(confidence={"azimuth": 0.5, "overall": 0.8}, confidence_features=refined)
+    localise_confidence(est, SimpleNamespace(score=0.55, margin=0.02), cal)
+    assert est.confidence == {"azimuth": 0.5, "overall": p}
+    localise_confidence(est, None, cal)  # a given box: nothing to weigh
+    assert est.confidence["overall"] == p
+    net = LogisticModel(NETWORK_FEATURES, np.zeros(2), np.ones(2), np.zeros(2), 0.0)
+    d = Calibration(None, net, {}, det).as_dict()
+    assert Calibration.from_dict(d, "x").detected.features == DETECTED_FEATURES
+    d["models"]["detected"]["features"] = ["margin", "score", "loc_score"]
+    with pytest.raises(ValueError, match="detected.*must be"):
+        Calibration.from_dict(d, "x")
+
+
+def test_the_shipped_calibration_has_a_detected_model_fitted_on_validation_reports():
+    from pfs_cli.predict.confidence import DETECTED_FEATURES
+    from pfs_cli.weights import calibration_path, read_manifest, resolve_weights
+
+    w = resolve_weights(None)
+    cal = Calibration.read(calibration_path(w))
+    assert cal.detected is not None and cal.detected.features == DETECTED_FEATURES
+    assert cal.detected.coef[0] > 0 and cal.detected.coef[2] > 0  # trusts the answer, and a clear winner more
+    assert all("findset-val" in r or "det_" in r for r in cal.provenance["detected"]["reports"])  # validation only
+    assert read_manifest(w)["confidence"]["metrics"]["detected_validation"]["records"] > 0

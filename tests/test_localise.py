@@ -147,3 +147,22 @@ def test_a_folder_run_lists_the_photos_whose_object_was_not_found(capsys):
     err = capsys.readouterr().err
     assert "1 of 3 photos: the object was not found" in err
     assert "not found: b.jpg: ambiguous" in err and "a.jpg" not in err and "c.jpg" not in err
+
+
+def test_a_refined_answer_in_a_found_box_has_the_detected_confidence(horse_path, renderer, one_torch_thread):
+    """With refinement (the default path), the answer in a found box reports the calibration's detected
+    confidence: the same answer given that box as --bbox, its localiser's score and margin weighed in."""
+    from pfs_cli import PoseEstimator
+
+    est = PoseEstimator(tta=False)
+    shape = est.shape(horse_path)
+    img, truth = _photo_with_horse(shape.mesh, renderer, (430.0, 300.0), 9.0, Viewpoint(90.0, 10.0, 0.0), seed=1)
+    found = est.estimate(img, shape)
+    given = est.estimate(img, shape, bbox=found["bbox"])
+    assert found["bbox_source"] == "detected" and given["bbox_source"] == "given"
+    assert found["viewpoint"] == pytest.approx(given["viewpoint"], abs=1e-6)  # the same crop, the same answer
+    cal, loc = est.predictor.calibration, found["localisation"]
+    want = cal.localised(given["confidence"]["overall"], {"margin": 0.0}, loc["score"], loc["margin"])
+    assert found["confidence"]["overall"] == pytest.approx(want, abs=2e-3)
+    assert found["confidence"]["overall"] != pytest.approx(given["confidence"]["overall"], abs=1e-3)
+    jsonschema.validate(found, SCHEMA)

@@ -23,6 +23,7 @@ import numpy as np
 
 from . import metrics as ev
 from .confidence import confidence_metrics, write_confidence_figures
+from ..predict.localise import localise_confidence
 from .bop_detect import DETECT_BOX, add_box_metrics, record_fields, timed_locate
 from .bop_format import BopError, BopInstance, BopObject, load_bop_dataset, load_model_points
 from .runner import Method, Sample, run
@@ -317,6 +318,8 @@ def run_bop_eval(
 
     def score(sample: Sample, est, shape_obj_id) -> dict:
         inst = sample.truth
+        if detect:  # the answer's confidence weighs the found box in, as predict's does
+            localise_confidence(est, found[sample.key][0], getattr(predictor, "calibration", None))
         rec = _score(inst, ds.objects[inst.obj_id], points[inst.obj_id], est, sample.intrinsics, gt_vp[sample.key],
                      ds.root, shape_obj_id)
         return {**rec, "localisation": record_fields(found[sample.key])} if detect else rec

@@ -8,6 +8,11 @@ answer moved from the network's viewpoint (symmetry-aware), the network's belief
 answer's. Without refinement only the network's
 features exist (the ``network`` model).
 
+An answer in a box the finder found (``bbox_source`` "detected", :mod:`pfs_cli.predict.localise`) is right only if
+the box is: its ``overall`` is then the ``detected`` model's (:meth:`Calibration.localised`), of the refined
+answer's calibrated confidence (as a logit) and the localiser's score and margin over the best other place
+(:data:`DETECTED_FEATURES`); without that model, or for an answer that was not refined, the box is not weighed.
+
 The **calibration** (:class:`Calibration`) is a logistic model per feature set, fitted on the validation
 sets only (benchmarks/fit_confidence.py) and shipped beside the weights as ``<stem>.confidence.json``,
 named with its sha256 in the weights' manifest (``"confidence"``), checked on load like the comparator:
@@ -31,6 +36,8 @@ HIT_THRESHOLD_DEG = 30.0  # what "right" means: rotation error below pi/6
 # the feature sets, in the order of each model's coefficients
 NETWORK_FEATURES = ("log_bin_prob", "min_bin_prob")
 REFINED_FEATURES = ("margin", "score", "score_gain", "moved_deg", "log_prior", *NETWORK_FEATURES)
+DETECTED_FEATURES = ("answer_logit", "loc_score", "loc_margin")
+LOC_MARGIN_CAP = 0.2  # a localisation margin above this, or no other place at all, counts as this
 
 
 def _f(x, default: float = 0.0) -> float:
@@ -56,6 +63,15 @@ def answer_features(confidence: dict, refinement: dict | None, moved_deg: float 
             "score_gain": score - _f(refinement.get("network_score"), score),
             "moved_deg": min(_f(moved_deg), 180.0), "log_prior": max(_f(refinement.get("log_prior"), -20.0), -20.0),
             **out}
+
+
+def detected_features(overall: float, loc_score, loc_margin) -> dict:
+    """The features of a refined answer in a found box (:data:`DETECTED_FEATURES`): its calibrated confidence
+    ``overall`` as a logit, the localiser's score and its margin (None: no other place; capped at
+    :data:`LOC_MARGIN_CAP`)."""
+    c = min(max(_f(overall, 0.5), 1e-4), 1.0 - 1e-4)
+    margin = LOC_MARGIN_CAP if loc_margin is None else min(_f(loc_margin), LOC_MARGIN_CAP)
+    return {"answer_logit": math.log(c / (1.0 - c)), "loc_score": _f(loc_score), "loc_margin": margin}
 
 
 @dataclass(frozen=True)
@@ -88,7 +104,7 @@ class LogisticModel:
         if any(len(a) != len(feats) for a in arrs) or not all(np.isfinite(a).all() for a in arrs) \
                 or not math.isfinite(icpt) or (arrs[1] <= 0).any():
             raise ValueError(f"{where}: the model's mean/scale/coef must be {len(feats)} finite numbers (scale > 0)")
-        unknown = set(feats) - set(REFINED_FEATURES)
+        unknown = set(feats) - set(REFINED_FEATURES) - set(DETECTED_FEATURES)
         if unknown:
             raise ValueError(f"{where}: unknown features {sorted(unknown)}")
         return cls(feats, arrs[0], arrs[1], arrs[2], icpt)
@@ -118,21 +134,32 @@ def fit_logistic(X: np.ndarray, y: np.ndarray, features, l2: float = 1.0, iters:
 
 @dataclass(frozen=True)
 class Calibration:
-    """The shipped calibration: a model for refined answers and one for the network's alone."""
+    """The shipped calibration: a model for refined answers, one for the network's alone and, optionally, one for
+    refined answers in found boxes (``detected``)."""
 
     refined: LogisticModel | None
     network: LogisticModel | None
     provenance: dict
+    detected: LogisticModel | None = None
 
     def overall(self, feats: dict) -> float | None:
         """The calibrated probability that the answer is right, for features of either set (None: no model)."""
         model = self.refined if "margin" in feats else self.network
         return None if model is None else round(model.probability(feats), 4)
 
+    def localised(self, overall: float | None, feats: dict, loc_score, loc_margin) -> float | None:
+        """``overall`` of an answer in a found box: the ``detected`` model's probability of its
+        :func:`detected_features`; ``overall`` as it is without that model, for an answer that was not refined
+        (``feats`` without the refined features) or without an ``overall``."""
+        if self.detected is None or overall is None or "margin" not in (feats or {}):
+            return overall
+        return round(self.detected.probability(detected_features(overall, loc_score, loc_margin)), 4)
+
     def as_dict(self) -> dict:
         return {"format": CALIBRATION_FORMAT, "format_version": CALIBRATION_VERSION,
                 "hit_threshold_deg": HIT_THRESHOLD_DEG,
-                "models": {k: m.as_dict() for k, m in (("refined", self.refined), ("network", self.network)) if m},
+                "models": {k: m.as_dict() for k, m in (("refined", self.refined), ("network", self.network),
+                                                       ("detected", self.detected)) if m},
                 "provenance": self.provenance}
 
     @classmethod
@@ -142,10 +169,13 @@ class Calibration:
         if d.get("format_version") != CALIBRATION_VERSION:
             raise ValueError(f"{where}: format_version {d.get('format_version')!r}, this pfs reads {CALIBRATION_VERSION}")
         models = d.get("models") if isinstance(d.get("models"), dict) else {}
-        got = {k: LogisticModel.from_dict(models[k], f"{where} ({k})") for k in ("refined", "network") if k in models}
-        if not got:
+        got = {k: LogisticModel.from_dict(models[k], f"{where} ({k})") for k in ("refined", "network", "detected")
+               if k in models}
+        if not got.keys() & {"refined", "network"}:
             raise ValueError(f"{where}: holds no model (\"refined\" or \"network\")")
-        return cls(got.get("refined"), got.get("network"), dict(d.get("provenance") or {}))
+        if "detected" in got and set(got["detected"].features) != set(DETECTED_FEATURES):
+            raise ValueError(f"{where} (detected): its features must be {', '.join(DETECTED_FEATURES)}")
+        return cls(got.get("refined"), got.get("network"), dict(d.get("provenance") or {}), got.get("detected"))
 
     @classmethod
     def read(cls, path: str | Path) -> Calibration:

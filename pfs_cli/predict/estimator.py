@@ -199,7 +199,7 @@ class PoseEstimator:
         if top_k < 1:
             raise PfsError(f"--top-k {top_k}: must be at least 1")
         self.embed(shape, self.bank_distance_hint([(x.bbox_xywh, x.intrinsics, x.bbox_source) for x in inputs]))
-        from .localise import add_to_record, localise_inputs
+        from .localise import add_to_record, localise_confidence, localise_inputs
 
         localise_inputs(self, inputs, shape, self.detect)
         p = self.predictor
@@ -209,6 +209,7 @@ class PoseEstimator:
         net_ms = (time.perf_counter() - t_net) * 1000 / max(1, len(inputs))
         out = []
         for x, est in zip(inputs, ests):
+            localise_confidence(est, x.localisation, p.calibration)
             rec = pose_record(est, image=x.name, image_size=x.image.size, mesh_source=shape.record_fields,
                               weights_id=p.weights_id, bbox_source=x.bbox_source, intrinsics=x.intrinsics,
                               intrinsics_source="given" if x.intrinsics is not None else None, up=shape.up,

@@ -405,6 +405,16 @@ def add_to_record(rec: dict, loc: Localisation | None) -> dict:
     return rec
 
 
+def localise_confidence(est, loc: Localisation | None, calibration) -> None:
+    """An answer's ``confidence.overall`` in a found box, in place: the calibration's ``detected`` model weighs the
+    localiser's score and margin in (:meth:`pfs_cli.predict.confidence.Calibration.localised`); unchanged without
+    a found box or a calibration."""
+    if loc is None or calibration is None or not est.confidence:
+        return
+    est.confidence = {**est.confidence, "overall": calibration.localised(
+        est.confidence.get("overall"), est.confidence_features, loc.score, loc.margin)}
+
+
 def fit_region(region, width: int, height: int) -> tuple:
     """A square region moved (and shrunk, if need be) to lie inside the image: a crop past the border is padded
     with black, which the templates' black background matches too well."""
