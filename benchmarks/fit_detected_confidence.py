@@ -1,17 +1,18 @@
-"""Fit the confidence of answers in found boxes (the calibration's ``detected`` model) on validation evaluations.
+"""Fit the confidence of answers in found boxes (the calibration's ``detected`` models) on validation evaluations.
 
-Input: report.json files of ``pfs eval bop SET --box detect --out DIR`` runs (refinement on, the defaults) on the
-VALIDATION find sets. Each record carries the refined answer's ``confidence_features``, the localiser's ``score``
+Input: report.json files of ``pfs eval bop SET --box detect --out DIR`` runs on the VALIDATION find sets: with
+refinement on (the defaults) for the ``detected`` model, with ``--no-refine`` for ``detected_network``
+(``--answers network``). Each record carries the answer's ``confidence_features``, the localiser's ``score``
 and ``margin``, and the rotation error. The answer's own calibrated confidence is recomputed from its features
-with the shipped calibration's ``refined`` model (what ``pfs predict`` computes before it weighs the box in), so
-the fit does not depend on whether the reports were made with a ``detected`` model or not. Fitted: a logistic
+with the shipped calibration's ``refined`` or ``network`` model (what ``pfs predict`` computes before it weighs the
+box in), so the fit does not depend on whether the reports were made with a detected model or not. Fitted: a logistic
 model of a hit (error < 30 deg) on :data:`pfs_cli.predict.confidence.DETECTED_FEATURES`. Scored by 5-fold
 cross-validation over all records and by fitting on each report and scoring the other.
 
-    python benchmarks/fit_detected_confidence.py V1/report.json V2/report.json [--weights pfs-mv-default] [--write]
+    python benchmarks/fit_detected_confidence.py V1/report.json V2/report.json [--answers refined|network] [--write]
 
-With ``--write`` the model is added to the shipped calibration (its ``refined`` and ``network`` models
-unchanged) and the weights' manifest names the new file. Test-set reports are never inputs here.
+With ``--write`` the model is added to the shipped calibration (its other models unchanged) and the weights'
+manifest names the new file. Test-set reports are never inputs here.
 """
 
 from __future__ import annotations
@@ -27,13 +28,14 @@ from pfs_cli.evaluate.confidence import confidence_metrics
 from pfs_cli.predict.confidence import DETECTED_FEATURES, HIT_THRESHOLD_DEG, Calibration, detected_features, fit_logistic
 
 
-def load(report: str, calibration: Calibration) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(features [N, 3] in DETECTED_FEATURES order, rotation errors [N], the answers' own confidences [N])."""
+def load(report: str, calibration: Calibration, refined: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(features [N, 3] in DETECTED_FEATURES order, rotation errors [N], the answers' own confidences [N]) of the
+    refined answers (``refined``) or the network's own."""
     recs = json.loads(Path(report).read_text())["instances"]
     rows, err, own = [], [], []
     for r in recs:
         feats, loc = r["pred"].get("confidence_features") or {}, r.get("localisation")
-        if "margin" not in feats or loc is None:
+        if not feats or ("margin" in feats) != refined or loc is None:
             continue
         c = calibration.overall(feats)
         d = detected_features(c, loc["score"], loc["margin"])
@@ -41,7 +43,8 @@ def load(report: str, calibration: Calibration) -> tuple[np.ndarray, np.ndarray,
         err.append(float(r["errors"]["rot_deg"]))
         own.append(c)
     if not rows:
-        sys.exit(f"{report}: no refined answers with a localisation (run `pfs eval bop SET --box detect --out DIR`)")
+        sys.exit(f"{report}: no {'refined' if refined else 'network'} answers with a localisation (run `pfs eval bop "
+                 f"SET --box detect --out DIR`{'' if refined else ' --no-refine'})")
     return np.array(rows), np.array(err), np.array(own)
 
 
@@ -60,13 +63,15 @@ def main() -> None:
     ap.add_argument("--weights", default="pfs-mv-default")
     ap.add_argument("--l2", type=float, default=1.0)
     ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument("--answers", choices=("refined", "network"), default="refined",
+                    help="refined (the detected model) or network (--no-refine runs: detected_network)")
     ap.add_argument("--write", action="store_true", help="add the model to the calibration beside the weights")
     a = ap.parse_args()
     from pfs_cli.weights import calibration_path, resolve_weights
 
     weights = resolve_weights(a.weights)
     shipped = Calibration.read(calibration_path(weights))
-    data = [load(r, shipped) for r in a.reports]
+    data = [load(r, shipped, a.answers == "refined") for r in a.reports]
     X, err, own = (np.concatenate([d[k] for d in data]) for k in range(3))
     hit = err < HIT_THRESHOLD_DEG
     fold = np.random.default_rng(0).integers(0, a.folds, len(X))
@@ -86,15 +91,19 @@ def main() -> None:
     out["coef"] = dict(zip(model.features, np.round(model.coef, 3).tolist()))
     print(json.dumps(out, indent=1))
     if a.write:
+        import dataclasses
+
         from pfs_cli.weights import read_manifest, save_calibration
 
-        prov = {**shipped.provenance, "detected": {
+        key = "detected" if a.answers == "refined" else "detected_network"
+        prov = {**shipped.provenance, key: {
             "fit": "logistic regression (Newton, L2 %g on standardised features), hit = error < %g deg"
                    % (a.l2, HIT_THRESHOLD_DEG),
-            "reports": a.reports, "command": "python benchmarks/fit_detected_confidence.py " + " ".join(sys.argv[1:])}}
+            "reports": a.reports,
+            "datasets": [json.loads(Path(r).read_text())["summary"].get("dataset") for r in a.reports], "command": "python benchmarks/fit_detected_confidence.py " + " ".join(sys.argv[1:])}}
         metrics = dict((read_manifest(weights).get("confidence") or {}).get("metrics") or {})
-        metrics["detected_validation"] = out
-        path = save_calibration(Calibration(shipped.refined, shipped.network, prov, model), weights, metrics=metrics)
+        metrics[f"{key}_validation"] = out
+        path = save_calibration(dataclasses.replace(shipped, provenance=prov, **{key: model}), weights, metrics=metrics)
         print(f"wrote {path}")
 
 

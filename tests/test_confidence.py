@@ -177,7 +177,12 @@ def test_an_answer_in_a_found_box_weighs_the_localisation_in():
     p = cal.localised(0.8, refined, 0.55, 0.02)
     assert p == pytest.approx(1 / (1 + math.exp(-(math.log(4.0) + 10 * 0.02 - 1.0))), abs=1e-4)
     assert cal.localised(0.8, refined, 0.55, 0.15) > p  # a clearer winner, more trust
-    assert cal.localised(0.8, {"log_bin_prob": -2.0}, 0.55, 0.02) == 0.8  # the network alone: unchanged
+    assert cal.localised(0.8, {"log_bin_prob": -2.0}, 0.55, 0.02) == 0.8  # the network alone: no model for it
+    det_net = LogisticModel(DETECTED_FEATURES, np.zeros(3), np.ones(3), np.array([1.0, 0.0, 0.0]), -2.0)
+    both = Calibration(None, None, {}, det, det_net)
+    assert both.localised(0.8, {"log_bin_prob": -2.0}, 0.55, 0.02) == pytest.approx(
+        1 / (1 + math.exp(-(math.log(4.0) - 2.0))), abs=1e-4)  # the network's answer: its own detected model
+    assert both.localised(0.8, refined, 0.55, 0.02) == p
     assert cal.localised(None, refined, 0.55, 0.02) is None
     assert Calibration(None, None, {}).localised(0.8, refined, 0.55, 0.02) == 0.8  # no detected model
     est = SimpleNamespace(confidence={"azimuth": 0.5, "overall": 0.8}, confidence_features=refined)
@@ -186,8 +191,9 @@ def test_an_answer_in_a_found_box_weighs_the_localisation_in():
     localise_confidence(est, None, cal)  # a given box: nothing to weigh
     assert est.confidence["overall"] == p
     net = LogisticModel(NETWORK_FEATURES, np.zeros(2), np.ones(2), np.zeros(2), 0.0)
-    d = Calibration(None, net, {}, det).as_dict()
-    assert Calibration.from_dict(d, "x").detected.features == DETECTED_FEATURES
+    d = Calibration(None, net, {}, det, det_net).as_dict()
+    back = Calibration.from_dict(d, "x")
+    assert back.detected.features == DETECTED_FEATURES and back.detected_network.intercept == -2.0
     d["models"]["detected"]["features"] = ["margin", "score", "loc_score"]
     with pytest.raises(ValueError, match="detected.*must be"):
         Calibration.from_dict(d, "x")
@@ -199,7 +205,9 @@ def test_the_shipped_calibration_has_a_detected_model_fitted_on_validation_repor
 
     w = resolve_weights(None)
     cal = Calibration.read(calibration_path(w))
-    assert cal.detected is not None and cal.detected.features == DETECTED_FEATURES
-    assert cal.detected.coef[0] > 0 and cal.detected.coef[2] > 0  # trusts the answer, and a clear winner more
-    assert all("findset-val" in r or "det_" in r for r in cal.provenance["detected"]["reports"])  # validation only
-    assert read_manifest(w)["confidence"]["metrics"]["detected_validation"]["records"] > 0
+    for key in ("detected", "detected_network"):  # refined answers and the network's own
+        model = getattr(cal, key)
+        assert model is not None and model.features == DETECTED_FEATURES
+        assert model.coef[0] > 0 and model.coef[2] > 0  # trusts the answer, and a clear winner more
+        assert sorted(cal.provenance[key]["datasets"]) == ["findset-val", "findset-val-hh"]  # validation only
+        assert read_manifest(w)["confidence"]["metrics"][f"{key}_validation"]["records"] > 0

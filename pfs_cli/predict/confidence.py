@@ -9,9 +9,9 @@ answer's. Without refinement only the network's
 features exist (the ``network`` model).
 
 An answer in a box the finder found (``bbox_source`` "detected", :mod:`pfs_cli.predict.localise`) is right only if
-the box is: its ``overall`` is then the ``detected`` model's (:meth:`Calibration.localised`), of the refined
-answer's calibrated confidence (as a logit) and the localiser's score and margin over the best other place
-(:data:`DETECTED_FEATURES`); without that model, or for an answer that was not refined, the box is not weighed.
+the box is: its ``overall`` is then the ``detected`` model's (``detected_network`` for the network's own answer;
+:meth:`Calibration.localised`), of the answer's calibrated confidence (as a logit) and the localiser's score and
+margin over the best other place (:data:`DETECTED_FEATURES`); without that model the box is not weighed.
 
 The **calibration** (:class:`Calibration`) is a logistic model per feature set, fitted on the validation
 sets only (benchmarks/fit_confidence.py) and shipped beside the weights as ``<stem>.confidence.json``,
@@ -38,6 +38,7 @@ NETWORK_FEATURES = ("log_bin_prob", "min_bin_prob")
 REFINED_FEATURES = ("margin", "score", "score_gain", "moved_deg", "log_prior", *NETWORK_FEATURES)
 DETECTED_FEATURES = ("answer_logit", "loc_score", "loc_margin")
 LOC_MARGIN_CAP = 0.2  # a localisation margin above this, or no other place at all, counts as this
+MODEL_KEYS = ("refined", "network", "detected", "detected_network")  # a calibration file's models
 
 
 def _f(x, default: float = 0.0) -> float:
@@ -66,7 +67,7 @@ def answer_features(confidence: dict, refinement: dict | None, moved_deg: float 
 
 
 def detected_features(overall: float, loc_score, loc_margin) -> dict:
-    """The features of a refined answer in a found box (:data:`DETECTED_FEATURES`): its calibrated confidence
+    """The features of an answer in a found box (:data:`DETECTED_FEATURES`): its calibrated confidence
     ``overall`` as a logit, the localiser's score and its margin (None: no other place; capped at
     :data:`LOC_MARGIN_CAP`)."""
     c = min(max(_f(overall, 0.5), 1e-4), 1.0 - 1e-4)
@@ -135,12 +136,13 @@ def fit_logistic(X: np.ndarray, y: np.ndarray, features, l2: float = 1.0, iters:
 @dataclass(frozen=True)
 class Calibration:
     """The shipped calibration: a model for refined answers, one for the network's alone and, optionally, one for
-    refined answers in found boxes (``detected``)."""
+    each of them in found boxes (``detected``, ``detected_network``)."""
 
     refined: LogisticModel | None
     network: LogisticModel | None
     provenance: dict
     detected: LogisticModel | None = None
+    detected_network: LogisticModel | None = None
 
     def overall(self, feats: dict) -> float | None:
         """The calibrated probability that the answer is right, for features of either set (None: no model)."""
@@ -148,18 +150,20 @@ class Calibration:
         return None if model is None else round(model.probability(feats), 4)
 
     def localised(self, overall: float | None, feats: dict, loc_score, loc_margin) -> float | None:
-        """``overall`` of an answer in a found box: the ``detected`` model's probability of its
-        :func:`detected_features`; ``overall`` as it is without that model, for an answer that was not refined
-        (``feats`` without the refined features) or without an ``overall``."""
-        if self.detected is None or overall is None or "margin" not in (feats or {}):
+        """``overall`` of an answer in a found box: the probability of its :func:`detected_features` under the
+        ``detected`` model (a refined answer: ``feats`` with the refined features) or ``detected_network`` (the
+        network's own); ``overall`` as it is without that model or without an ``overall``."""
+        model = self.detected if "margin" in (feats or {}) else self.detected_network
+        if model is None or overall is None:
             return overall
-        return round(self.detected.probability(detected_features(overall, loc_score, loc_margin)), 4)
+        return round(model.probability(detected_features(overall, loc_score, loc_margin)), 4)
 
     def as_dict(self) -> dict:
         return {"format": CALIBRATION_FORMAT, "format_version": CALIBRATION_VERSION,
                 "hit_threshold_deg": HIT_THRESHOLD_DEG,
                 "models": {k: m.as_dict() for k, m in (("refined", self.refined), ("network", self.network),
-                                                       ("detected", self.detected)) if m},
+                                                       ("detected", self.detected),
+                                                       ("detected_network", self.detected_network)) if m},
                 "provenance": self.provenance}
 
     @classmethod
@@ -169,13 +173,14 @@ class Calibration:
         if d.get("format_version") != CALIBRATION_VERSION:
             raise ValueError(f"{where}: format_version {d.get('format_version')!r}, this pfs reads {CALIBRATION_VERSION}")
         models = d.get("models") if isinstance(d.get("models"), dict) else {}
-        got = {k: LogisticModel.from_dict(models[k], f"{where} ({k})") for k in ("refined", "network", "detected")
-               if k in models}
+        got = {k: LogisticModel.from_dict(models[k], f"{where} ({k})") for k in MODEL_KEYS if k in models}
         if not got.keys() & {"refined", "network"}:
             raise ValueError(f"{where}: holds no model (\"refined\" or \"network\")")
-        if "detected" in got and set(got["detected"].features) != set(DETECTED_FEATURES):
-            raise ValueError(f"{where} (detected): its features must be {', '.join(DETECTED_FEATURES)}")
-        return cls(got.get("refined"), got.get("network"), dict(d.get("provenance") or {}), got.get("detected"))
+        for k in ("detected", "detected_network"):
+            if k in got and set(got[k].features) != set(DETECTED_FEATURES):
+                raise ValueError(f"{where} ({k}): its features must be {', '.join(DETECTED_FEATURES)}")
+        return cls(got.get("refined"), got.get("network"), dict(d.get("provenance") or {}), got.get("detected"),
+                   got.get("detected_network"))
 
     @classmethod
     def read(cls, path: str | Path) -> Calibration:
