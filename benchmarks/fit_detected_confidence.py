@@ -28,10 +28,11 @@ from pfs_cli.evaluate.confidence import confidence_metrics
 from pfs_cli.predict.confidence import DETECTED_FEATURES, HIT_THRESHOLD_DEG, Calibration, detected_features, fit_logistic
 
 
-def load(report: str, calibration: Calibration, refined: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(features [N, 3] in DETECTED_FEATURES order, rotation errors [N], the answers' own confidences [N]) of the
-    refined answers (``refined``) or the network's own."""
-    recs = json.loads(Path(report).read_text())["instances"]
+def load(report: str, calibration: Calibration, refined: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, str]:
+    """(features [N, 3] in DETECTED_FEATURES order, rotation errors [N], the answers' own confidences [N], the
+    report's dataset) of the refined answers (``refined``) or the network's own."""
+    doc = json.loads(Path(report).read_text())
+    recs = doc["instances"]
     rows, err, own = [], [], []
     for r in recs:
         feats, loc = r["pred"].get("confidence_features") or {}, r.get("localisation")
@@ -45,7 +46,7 @@ def load(report: str, calibration: Calibration, refined: bool) -> tuple[np.ndarr
     if not rows:
         sys.exit(f"{report}: no {'refined' if refined else 'network'} answers with a localisation (run `pfs eval bop "
                  f"SET --box detect --out DIR`{'' if refined else ' --no-refine'})")
-    return np.array(rows), np.array(err), np.array(own)
+    return np.array(rows), np.array(err), np.array(own), doc["summary"].get("dataset")
 
 
 def scores(conf, err) -> dict:
@@ -99,8 +100,8 @@ def main() -> None:
         prov = {**shipped.provenance, key: {
             "fit": "logistic regression (Newton, L2 %g on standardised features), hit = error < %g deg"
                    % (a.l2, HIT_THRESHOLD_DEG),
-            "reports": a.reports,
-            "datasets": [json.loads(Path(r).read_text())["summary"].get("dataset") for r in a.reports], "command": "python benchmarks/fit_detected_confidence.py " + " ".join(sys.argv[1:])}}
+            "reports": a.reports, "datasets": [d[3] for d in data],
+            "command": "python benchmarks/fit_detected_confidence.py " + " ".join(sys.argv[1:])}}
         metrics = dict((read_manifest(weights).get("confidence") or {}).get("metrics") or {})
         metrics[f"{key}_validation"] = out
         path = save_calibration(dataclasses.replace(shipped, provenance=prov, **{key: model}), weights, metrics=metrics)

@@ -161,9 +161,7 @@ class Calibration:
     def as_dict(self) -> dict:
         return {"format": CALIBRATION_FORMAT, "format_version": CALIBRATION_VERSION,
                 "hit_threshold_deg": HIT_THRESHOLD_DEG,
-                "models": {k: m.as_dict() for k, m in (("refined", self.refined), ("network", self.network),
-                                                       ("detected", self.detected),
-                                                       ("detected_network", self.detected_network)) if m},
+                "models": {k: getattr(self, k).as_dict() for k in MODEL_KEYS if getattr(self, k) is not None},
                 "provenance": self.provenance}
 
     @classmethod
