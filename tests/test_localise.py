@@ -91,6 +91,38 @@ def test_a_small_object_is_found_and_its_box_recovered(estimator, horse_shape, r
     assert r.candidates[0]["bbox"] == [round(v, 1) for v in r.bbox_xywh]
 
 
+def test_the_edge_templates_place_the_horse_among_their_best_matches(estimator, horse_shape, renderer):
+    """LINE-2D on the mesh's outline (pfs_cli.predict.edge_proposals): of its 15 best distinct places in a photo
+    of the horse over noise, one is the horse's box; every template is one of the searched object sizes."""
+    img, truth = _photo_with_horse(horse_shape.mesh, renderer, (200.0, 150.0), 10.0, Viewpoint(45.0, 20.0, 0.0), seed=3)
+    bank = bank_for_localising(estimator.predictor, horse_shape.embedding, horse_shape.mesh)
+    loc = Localiser(estimator.predictor.refiner)
+    edges = loc.edge_templates(bank, horse_shape.mesh)
+    assert loc.edge_templates(bank, horse_shape.mesh) is edges  # built once per bank
+    assert len(edges) >= 0.8 * 6 * len(bank.azimuths_deg) * len(bank.elevations_deg)  # 6 sizes, 40 to 226 px
+    wanted = 40.0 * 2 ** (np.arange(6) / 2)  # 40, 57, ..., 226
+    off_by = [np.abs(max(w, h) / wanted - 1).min() for _, _, w, h in edges.boxes_px.values()]
+    assert max(off_by) < 0.1  # (the silhouette's side after the render is scaled: within rounding)
+    found = edges.boxes(img, 15, LocaliseConfig().edge_threshold_pct)
+    assert 0 < len(found) <= 15 and all(s >= LocaliseConfig().edge_threshold_pct for _, s in found)
+    assert max(box_iou(b, truth) for b, _ in found) >= 0.5, (truth, found[:3])
+    r = loc.locate(img, bank, horse_shape.mesh)  # the finder verifies them beside its windows
+    assert r.edge_places == len(found) and r.crops >= LocaliseConfig().proposals + len(found)
+    off = Localiser(estimator.predictor.refiner, LocaliseConfig(edge_proposals=0)).locate(img, bank, horse_shape.mesh)
+    assert off.edge_places == 0 and off.crops < r.crops
+
+
+def test_an_opencv_without_its_contrib_modules_is_one_clear_error(monkeypatch):
+    import types
+
+    from pfs_cli.errors import PfsError
+    from pfs_cli.predict.edge_proposals import linemod
+
+    monkeypatch.setitem(__import__("sys").modules, "cv2", types.ModuleType("cv2"))  # opencv-python: no cv2.linemod
+    with pytest.raises(PfsError, match="opencv-contrib-python-headless"):
+        linemod()
+
+
 @pytest.mark.slow
 def test_a_bigger_photo_is_searched_at_640_px_and_its_box_scaled_back(estimator, horse_shape, renderer):
     img, truth = _photo_with_horse(horse_shape.mesh, renderer, (430.0, 300.0), 9.0, Viewpoint(90.0, 10.0, 0.0), seed=1)
@@ -115,7 +147,7 @@ def test_predict_without_a_box_detects_and_the_record_is_schema_valid(estimator,
     jsonschema.validate(rec, SCHEMA)
     assert rec["bbox_source"] == "detected" and rec["found"] is True
     assert box_iou(rec["bbox"], truth) >= 0.5
-    assert rec["localisation"]["method"] == "pfs-localise/1" and rec["timing_ms"]["localise"] > 0
+    assert rec["localisation"]["method"] == "pfs-localise/2" and rec["timing_ms"]["localise"] > 0
     assert Path(rec["overlay"]).is_file()
     # a given box wins, and the whole image is the crop with detection off
     given = estimator.estimate(img, horse_shape, bbox=truth)

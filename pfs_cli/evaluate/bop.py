@@ -23,7 +23,7 @@ import numpy as np
 
 from . import metrics as ev
 from .confidence import confidence_metrics, write_confidence_figures
-from ..predict.localise import localise_confidence
+from ..predict.localise import LOCALISER_ID, localise_confidence
 from .bop_detect import DETECT_BOX, add_box_metrics, record_fields, timed_locate
 from .bop_format import BopError, BopInstance, BopObject, load_bop_dataset, load_model_points
 from .runner import Method, Sample, run
@@ -351,7 +351,7 @@ def run_bop_eval(
         "refine": predictor.refine,
         "crop_context": predictor.config.crop_context,
         "filter": {"objects": ds.eval_obj_ids, "min_visib": ds.min_visib},
-        "box_source": "detect (pfs-localise/1; IoU against gt_visib)" if detect else ds.box_source,
+        "box_source": f"detect ({LOCALISER_ID}; IoU against gt_visib)" if detect else ds.box_source,
         "symmetry": sym_label,
         "frame": "egocentric R_obj2cam of the model file's frame (OpenCV camera); t in model units (mm)",
         "translation_source": ", ".join(t_sources) if t_sources else DEFAULT_T_SOURCE,

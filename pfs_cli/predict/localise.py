@@ -11,7 +11,9 @@ viewpoint.
    scale; each 4x4 block of its feature map (stride 32) is then the feature of one window, like the grid the
    bank's features pool to. Scales: crop-region sides from ``context x min_object_px`` to the photo's shorter
    side, ``scale_step`` apart.
-2. **Verify**: the ``proposals`` best windows (non-maximum suppressed) are cropped as the network crops a box
+   Beside them, ``edge_proposals`` places where the photo's edges match the mesh's outline (LINE-2D,
+   :mod:`pfs_cli.predict.edge_proposals`: independent of the object's colours and the templates' shading).
+2. **Verify**: the ``proposals`` best windows (non-maximum suppressed) and the edge places are cropped as the network crops a box
    (resize-and-pad of the square region) and scored exactly; the ``refine_top`` best are moved by a local
    search of their centre and side (``refine_rounds`` rounds of 6 moves, the step halved each round).
 3. **Box**: the winner is a square region (the network's crop region, ``crop_context x`` the box's longer
@@ -39,7 +41,7 @@ import numpy as np
 
 from ..camera import box_iou, mask_to_bbox, network_crop_box
 
-LOCALISER_ID = "pfs-localise/1"
+LOCALISER_ID = "pfs-localise/2"  # 2: edge proposals beside the windows
 
 
 @dataclass(frozen=True)
@@ -62,6 +64,9 @@ class LocaliseConfig:
     candidates_reported: int = 3  # places listed in the result
     size_prior_per_octave: float = 0.05  # places are ranked by score + this x log2(region side / the smallest
     # region side): small windows are many, so the best of them by chance scores high (a texture, part of another object)
+    edge_proposals: int = 15  # distinct LINE-2D matches verified beside the windows (0: none)
+    edge_threshold_pct: float = 50.0  # LINE-2D's similarity threshold (%): a match below it is not a place
+    edge_max_object_px: float = 230.0  # edge templates at object sides from min_object_px up to this, scale_step apart
     min_template_aspect: float = 0.15  # templates whose silhouette box is thinner (short / long side) are left out:
     # an edge-on view of a flat part is a line, and lines are everywhere in a photo
 
@@ -79,6 +84,7 @@ class Localisation:
     candidates: list = field(default_factory=list)  # [{"bbox": [x, y, w, h], "score": s}] best first, distinct places
     template: dict | None = None  # the winning template's viewpoint {azimuth, elevation}
     windows: int = 0  # windows scored in the proposal stage
+    edge_places: int = 0  # places proposed by the edge templates (verified with the windows)
     crops: int = 0  # exact crops scored
     seconds: float = 0.0
 
@@ -92,7 +98,7 @@ class Localisation:
         return {"method": LOCALISER_ID, "found": self.found, "reason": self.reason, "score": r4(self.score),
                 "runner_up_score": r4(self.runner_up_score), "margin": r4(self.margin),
                 "template": self.template, "candidates": self.candidates,
-                "windows": self.windows, "crops": self.crops, "seconds": round(self.seconds, 3)}
+                "windows": self.windows, "edge_places": self.edge_places, "crops": self.crops, "seconds": round(self.seconds, 3)}
 
 
 class Localiser:
@@ -106,7 +112,7 @@ class Localiser:
         if self.cells < 1 or self.grid % self.cells:
             raise ValueError(f"propose_cells must divide the scorer's grid {self.grid}, got {self.cells}")
         self.input_px = int(enc.size_px) * self.cells // self.grid  # a proposal window is scaled to this side
-        self._silhouettes = {}
+        self._silhouettes, self._edges = {}, {}
 
     # -- features --------------------------------------------------------------------------
     def _feature_map(self, grey):
@@ -225,6 +231,37 @@ class Localiser:
             self._silhouettes[key] = np.asarray(out, dtype=np.float64)
         return self._silhouettes[key]
 
+    def edge_templates(self, bank, mesh):
+        """The shape's edge templates (:class:`pfs_cli.predict.edge_proposals.EdgeTemplates`) at the bank's
+        viewpoints and the searched object sizes, built once per bank and kept; None without a mesh or when
+        ``edge_proposals`` is 0."""
+        if mesh is None or self.cfg.edge_proposals <= 0:
+            return None
+        key = (id(bank), bank.meta.get("features_sha256"))
+        if key not in self._edges:
+            from ..pose import Viewpoint, viewpoint_to_rotation
+            from .edge_proposals import EdgeTemplates
+
+            sides, s = [], self.cfg.min_object_px
+            while s <= self.cfg.edge_max_object_px:
+                sides.append(s)
+                s *= self.cfg.scale_step
+            rotations = [viewpoint_to_rotation(Viewpoint(float(a), float(e), 0.0))
+                         for e in bank.elevations_deg for a in bank.azimuths_deg]
+            distance = float(bank.meta.get("distance_radii", self.refiner.cfg.distance_radii))
+            if len(self._edges) >= 64:  # (bounded: an evaluation's shapes)
+                self._edges.clear()
+            self._edges[key] = EdgeTemplates.build(self.refiner.renderer, mesh.simplified(), rotations, distance, sides)
+        return self._edges[key]
+
+    def edge_regions(self, image, bank, mesh) -> list[tuple]:
+        """Square regions (the network's crop of each box) of the edge templates' best distinct matches."""
+        edges = self.edge_templates(bank, mesh)
+        if edges is None:
+            return []
+        found = edges.boxes(image, self.cfg.edge_proposals, self.cfg.edge_threshold_pct)
+        return [fit_region(network_crop_box(b, self.refiner.crop_context), image.width, image.height) for b, _ in found]
+
     def locate(self, image, bank, mesh) -> Localisation:
         """Find the object of ``bank`` (a :class:`pfs_cli.embedding.TemplateBank` of ``mesh``, a loaded Mesh, or
         None: no silhouettes, so no template left out and square boxes) in a PIL image. A photo whose longer side
@@ -267,7 +304,8 @@ class Localiser:
         if not kept:
             return Localisation(None, None, 0.0, False, "the photo is smaller than the smallest window", None,
                                 windows=len(windows), seconds=time.perf_counter() - t0)
-        regions = [r for _, r in kept]
+        edge = self.edge_regions(image, bank, mesh)
+        regions = [r for _, r in kept] + edge
         scores, tmpl = self._crop_scores(image, regions, bank_t)
         n_crops = len(regions)
         places = [(float(scores[k]), regions[k], int(tmpl[k])) for k in range(len(regions))]
@@ -297,8 +335,8 @@ class Localiser:
             close = sum(1 for p in distinct if best_rank - self.place_rank(p) < cfg.min_margin) + 1
             reason = (f"ambiguous: {close} places score within {cfg.min_margin} of the best "
                       f"({best_s:.3f} vs {runner:.3f})")
-        return Localisation(box, best_r, best_s, reason is None, reason, runner, cands, vp, len(windows), n_crops,
-                            time.perf_counter() - t0)
+        return Localisation(box, best_r, best_s, reason is None, reason, runner, cands, vp, len(windows), len(edge),
+                            n_crops, time.perf_counter() - t0)
 
     def _local_search(self, image, bank_t, score, region, tmpl):
         """Move a square region (centre and side) while its exact score rises; returns ((score, region, template),
