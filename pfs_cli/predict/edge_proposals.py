@@ -2,7 +2,7 @@
 
 The finder (:mod:`pfs_cli.predict.localise`) proposes windows with the grey templates' learned features, which
 on tilted views and on objects in their own colours often rank clutter above the object. **LINE-2D**
-(Hinterstoisser et al., TPAMI 2012, the method the LINEMOD objects were made for; OpenCV contrib's
+(Hinterstoisser et al., TPAMI 2012, the method the LINEMOD dataset was recorded to evaluate; OpenCV contrib's
 ``cv2.linemod``, colour-gradient modality) matches quantised gradient orientations along the silhouette and the
 inner edges, which do not depend on the object's colours or on the templates' shading, in tens of milliseconds a
 photo. Its own best match is rarely the object (photo textures have edges everywhere), so its best few distinct
