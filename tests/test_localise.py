@@ -112,6 +112,37 @@ def test_the_edge_templates_place_the_horse_among_their_best_matches(estimator, 
     assert off.edge_places == 0 and off.crops < r.crops
 
 
+def test_photos_of_any_size_are_searched_without_a_crash(estimator, horse_shape):
+    """OpenCV's LINE-2D asserts on, or crashes the process (SIGSEGV) for, photos whose sides are not multiples of
+    16 at each pyramid level; and a photo smaller than the smallest object's window left the local search
+    nothing to move to. Each size, in a child process (a crash fails the test, not the run): not found, exit 0."""
+    import subprocess
+    import sys
+
+    code = f"""
+import numpy as np
+from PIL import Image
+from pfs_cli import PoseEstimator
+from pfs_cli.predict.localise import Localiser, bank_for_localising
+est = PoseEstimator(tta=False, refine=False)
+shape = est.shape({str(SAMPLES / "horse.obj")!r})
+bank = bank_for_localising(est.predictor, shape.embedding, shape.mesh)
+loc = Localiser(est.predictor.refiner)
+for w, h in [(400, 300), (333, 251), (641, 479), (97, 61), (30, 500), (8, 8), (1, 1)]:
+    im = Image.fromarray((np.random.default_rng(0).random((h, w, 3)) * 255).astype(np.uint8))
+    r = loc.locate(im, bank, shape.mesh)
+    assert r.bbox_xywh is not None and not r.found, (w, h, r)
+    print(w, h, r.edge_places)
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    counts = {}
+    for line in res.stdout.strip().splitlines()[-7:]:
+        w, h, n = (int(v) for v in line.split())
+        counts[(w, h)] = n
+    assert counts[(400, 300)] > 0 and counts[(333, 251)] > 0  # noise has edges: LINE-2D matched there
+
+
 def test_an_opencv_without_its_contrib_modules_is_one_clear_error(monkeypatch):
     import types
 

@@ -85,8 +85,15 @@ class EdgeTemplates:
         overlapping a better one by more than ``nms_iou`` is the same place."""
         if not self.boxes_px or n <= 0:
             return []
-        rgb = np.asarray(image.convert("RGB"))
-        matches, _ = self.detector.match([np.ascontiguousarray(rgb[:, :, ::-1])], float(threshold_pct), [CLASS_ID])
+        cv2 = linemod()
+        bgr = np.asarray(image.convert("RGB"))[:, :, ::-1]
+        h, w = bgr.shape[:2]
+        # OpenCV's LINE-2D asserts that each pyramid level's side is a multiple of its T, and crashes (SIGSEGV in
+        # orUnaligned8u, opencv/opencv#29559) unless every level's row is a multiple of 16 bytes: pad right and
+        # bottom to a multiple of 16 px at the top level, by repeating the border (no new edges there)
+        step = 16 * 2 ** (len(PYRAMID_T) - 1)
+        bgr = cv2.copyMakeBorder(np.ascontiguousarray(bgr), 0, -h % step, 0, -w % step, cv2.BORDER_REPLICATE)
+        matches, _ = self.detector.match([bgr], float(threshold_pct), [CLASS_ID])
         out = []
         for m in matches:  # sorted by similarity
             dx, dy, w, h = self.boxes_px[m.template_id]

@@ -351,6 +351,8 @@ class Localiser:
                      (cx, cy, side * k), (cx, cy, side / k)]
             cand = [fit_region((mx - ms / 2, my - ms / 2, ms, ms), image.width, image.height) for mx, my, ms in moves
                     if ms >= self.refiner.crop_context * cfg.min_object_px * 0.8]
+            if not cand:  # (a photo smaller than the smallest object's region: its one window stays)
+                break
             sc, tm = self._crop_scores(image, cand, bank_t)
             n += len(cand)
             ranks = [self.rank(v, c[2]) for v, c in zip(sc, cand)]
