@@ -143,6 +143,21 @@ for w, h in [(400, 300), (333, 251), (641, 479), (97, 61), (30, 500), (8, 8), (1
     assert counts[(400, 300)] > 0 and counts[(333, 251)] > 0  # noise has edges: LINE-2D matched there
 
 
+def test_an_opencv_error_in_the_edge_search_is_one_clear_error():
+    import cv2
+    from PIL import Image
+
+    from pfs_cli.errors import PfsError
+    from pfs_cli.predict.edge_proposals import EdgeTemplates
+
+    class Failing:
+        def match(self, *args):
+            raise cv2.error("OpenCV(5.1.0) linemod.cpp:1: error: (-215:Assertion failed) something")
+
+    with pytest.raises(PfsError, match=r"could not search this 64x48 photo \(.*Assertion failed.*\); pass --bbox"):
+        EdgeTemplates(Failing(), {0: (0, 0, 10, 10)}).boxes(Image.new("RGB", (64, 48)), 15, 50.0)
+
+
 def test_an_opencv_without_its_contrib_modules_is_one_clear_error(monkeypatch):
     import types
 

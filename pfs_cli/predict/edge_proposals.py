@@ -93,7 +93,11 @@ class EdgeTemplates:
         # bottom to a multiple of 16 px at the top level, by repeating the border (no new edges there)
         step = 16 * 2 ** (len(PYRAMID_T) - 1)
         bgr = cv2.copyMakeBorder(np.ascontiguousarray(bgr), 0, -h % step, 0, -w % step, cv2.BORDER_REPLICATE)
-        matches, _ = self.detector.match([bgr], float(threshold_pct), [CLASS_ID])
+        try:
+            matches, _ = self.detector.match([bgr], float(threshold_pct), [CLASS_ID])
+        except cv2.error as e:
+            msg = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
+            raise PfsError(f"the edge templates could not search this {w}x{h} photo ({msg}); pass --bbox") from None
         out = []
         for m in matches:  # sorted by similarity
             dx, dy, w, h = self.boxes_px[m.template_id]
