@@ -216,16 +216,12 @@ class Localiser:
             return None
         key = (id(bank), bank.meta.get("features_sha256"))
         if key not in self._silhouettes:
-            from ..pose import Viewpoint, viewpoint_to_rotation
-
             rs = int(bank.meta.get("render_px", self.refiner.cfg.render_px))
             distance = float(bank.meta.get("distance_radii", self.refiner.cfg.distance_radii))
             simple, out = mesh.simplified(), []
-            for e in bank.elevations_deg:
-                for a in bank.azimuths_deg:
-                    R = viewpoint_to_rotation(Viewpoint(float(a), float(e), 0.0))
-                    box = mask_to_bbox(self.refiner.renderer.render_grey(simple, R, distance, rs).mask)
-                    out.append(box if box is not None else (np.nan,) * 4)
+            for R in bank_rotations(bank):
+                box = mask_to_bbox(self.refiner.renderer.render_grey(simple, R, distance, rs).mask)
+                out.append(box if box is not None else (np.nan,) * 4)
             if len(self._silhouettes) >= 64:  # (bounded: an evaluation's shapes)
                 self._silhouettes.clear()
             self._silhouettes[key] = np.asarray(out, dtype=np.float64)
@@ -239,19 +235,17 @@ class Localiser:
             return None
         key = (id(bank), bank.meta.get("features_sha256"))
         if key not in self._edges:
-            from ..pose import Viewpoint, viewpoint_to_rotation
             from .edge_proposals import EdgeTemplates
 
             sides, s = [], self.cfg.min_object_px
             while s <= self.cfg.edge_max_object_px:
                 sides.append(s)
                 s *= self.cfg.scale_step
-            rotations = [viewpoint_to_rotation(Viewpoint(float(a), float(e), 0.0))
-                         for e in bank.elevations_deg for a in bank.azimuths_deg]
             distance = float(bank.meta.get("distance_radii", self.refiner.cfg.distance_radii))
             if len(self._edges) >= 64:  # (bounded: an evaluation's shapes)
                 self._edges.clear()
-            self._edges[key] = EdgeTemplates.build(self.refiner.renderer, mesh.simplified(), rotations, distance, sides)
+            self._edges[key] = EdgeTemplates.build(self.refiner.renderer, mesh.simplified(), bank_rotations(bank),
+                                                   distance, sides)
         return self._edges[key]
 
     def edge_regions(self, image, bank, mesh) -> list[tuple]:
@@ -453,6 +447,15 @@ def localise_confidence(est, loc: Localisation | None, calibration) -> None:
         return
     est.confidence = {**est.confidence, "overall": calibration.localised(
         est.confidence.get("overall"), est.confidence_features, loc.score, loc.margin)}
+
+
+def bank_rotations(bank) -> list[np.ndarray]:
+    """The bank's viewpoints (in-plane 0) as norm -> camera rotations, in the order of its templates (elevation
+    major, azimuth minor)."""
+    from ..pose import Viewpoint, viewpoint_to_rotation
+
+    return [viewpoint_to_rotation(Viewpoint(float(a), float(e), 0.0)) for e in bank.elevations_deg
+            for a in bank.azimuths_deg]
 
 
 def fit_region(region, width: int, height: int) -> tuple:
