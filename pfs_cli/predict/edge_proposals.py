@@ -90,7 +90,8 @@ class EdgeTemplates:
         h, w = bgr.shape[:2]
         # OpenCV's LINE-2D asserts that each pyramid level's side is a multiple of its T, and crashes (SIGSEGV in
         # orUnaligned8u, opencv/opencv#29559) unless every level's row is a multiple of 16 bytes: pad right and
-        # bottom to a multiple of 16 px at the top level, by repeating the border (no new edges there)
+        # bottom to a multiple of 16 px at the coarsest level (32 at the photo's), by repeating the border (no new
+        # edges there)
         step = 16 * 2 ** (len(PYRAMID_T) - 1)
         bgr = cv2.copyMakeBorder(np.ascontiguousarray(bgr), 0, -h % step, 0, -w % step, cv2.BORDER_REPLICATE)
         try:
@@ -100,8 +101,8 @@ class EdgeTemplates:
             raise PfsError(f"the edge templates could not search this {w}x{h} photo ({msg}); pass --bbox") from None
         out = []
         for m in matches:  # sorted by similarity
-            dx, dy, w, h = self.boxes_px[m.template_id]
-            box = (float(m.x + dx), float(m.y + dy), float(w), float(h))
+            dx, dy, bw, bh = self.boxes_px[m.template_id]
+            box = (float(m.x + dx), float(m.y + dy), float(bw), float(bh))
             if all(box_iou(box, b) <= nms_iou for b, _ in out):
                 out.append((box, float(m.similarity)))
                 if len(out) >= n:

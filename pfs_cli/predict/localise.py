@@ -179,13 +179,8 @@ class Localiser:
 
     def scales(self, width: int, height: int) -> list[float]:
         """Region sides (px) of the proposal stage: from the smallest object's region to the shorter side."""
-        lo = self.refiner.crop_context * self.cfg.min_object_px
         hi = float(min(width, height))
-        out, s = [], lo
-        while s <= hi * 1.001:
-            out.append(s)
-            s *= self.cfg.scale_step
-        return out or [hi]
+        return geometric_steps(self.refiner.crop_context * self.cfg.min_object_px, hi, self.cfg.scale_step) or [hi]
 
     def propose(self, image, bank_t) -> list[tuple[float, tuple]]:
         """(score, square region) of every window of every scale, best first."""
@@ -214,18 +209,15 @@ class Localiser:
         once per bank and kept; None without a mesh."""
         if mesh is None:
             return None
-        key = (id(bank), bank.meta.get("features_sha256"))
-        if key not in self._silhouettes:
+        def make():
             rs = int(bank.meta.get("render_px", self.refiner.cfg.render_px))
-            distance = float(bank.meta.get("distance_radii", self.refiner.cfg.distance_radii))
             simple, out = mesh.simplified(), []
             for R in bank_rotations(bank):
-                box = mask_to_bbox(self.refiner.renderer.render_grey(simple, R, distance, rs).mask)
+                box = mask_to_bbox(self.refiner.renderer.render_grey(simple, R, self._bank_distance(bank), rs).mask)
                 out.append(box if box is not None else (np.nan,) * 4)
-            if len(self._silhouettes) >= 64:  # (bounded: an evaluation's shapes)
-                self._silhouettes.clear()
-            self._silhouettes[key] = np.asarray(out, dtype=np.float64)
-        return self._silhouettes[key]
+            return np.asarray(out, dtype=np.float64)
+
+        return self._per_bank(self._silhouettes, bank, make)
 
     def edge_templates(self, bank, mesh):
         """The shape's edge templates (:class:`pfs_cli.predict.edge_proposals.EdgeTemplates`) at the bank's
@@ -233,20 +225,25 @@ class Localiser:
         ``edge_proposals`` is 0."""
         if mesh is None or self.cfg.edge_proposals <= 0:
             return None
-        key = (id(bank), bank.meta.get("features_sha256"))
-        if key not in self._edges:
-            from .edge_proposals import EdgeTemplates
+        from .edge_proposals import EdgeTemplates
 
-            sides, s = [], self.cfg.min_object_px
-            while s <= self.cfg.edge_max_object_px:
-                sides.append(s)
-                s *= self.cfg.scale_step
-            distance = float(bank.meta.get("distance_radii", self.refiner.cfg.distance_radii))
-            if len(self._edges) >= 64:  # (bounded: an evaluation's shapes)
-                self._edges.clear()
-            self._edges[key] = EdgeTemplates.build(self.refiner.renderer, mesh.simplified(), bank_rotations(bank),
-                                                   distance, sides)
-        return self._edges[key]
+        sides = geometric_steps(self.cfg.min_object_px, self.cfg.edge_max_object_px, self.cfg.scale_step)
+        return self._per_bank(self._edges, bank, lambda: EdgeTemplates.build(
+            self.refiner.renderer, mesh.simplified(), bank_rotations(bank), self._bank_distance(bank), sides))
+
+    def _bank_distance(self, bank) -> float:
+        """The camera distance (radii) the bank's templates were rendered at."""
+        return float(bank.meta.get("distance_radii", self.refiner.cfg.distance_radii))
+
+    @staticmethod
+    def _per_bank(store: dict, bank, make):
+        """``make()`` once per bank (by identity and features), kept in ``store`` (bounded: an evaluation's shapes)."""
+        key = (id(bank), bank.meta.get("features_sha256"))
+        if key not in store:
+            if len(store) >= 64:
+                store.clear()
+            store[key] = make()
+        return store[key]
 
     def edge_regions(self, image, bank, mesh) -> list[tuple]:
         """Square regions (the network's crop of each box) of the edge templates' best distinct matches."""
@@ -456,6 +453,15 @@ def bank_rotations(bank) -> list[np.ndarray]:
 
     return [viewpoint_to_rotation(Viewpoint(float(a), float(e), 0.0)) for e in bank.elevations_deg
             for a in bank.azimuths_deg]
+
+
+def geometric_steps(lo: float, hi: float, step: float) -> list[float]:
+    """``lo, lo x step, lo x step^2, ...`` up to ``hi`` (within 0.1%)."""
+    out, s = [], float(lo)
+    while s <= hi * 1.001:
+        out.append(s)
+        s *= step
+    return out
 
 
 def fit_region(region, width: int, height: int) -> tuple:
